@@ -1,0 +1,67 @@
+"""The Suite / Task contract (DESIGN.md): what the runner needs from a task suite, nothing about models or decoders.
+
+An environment is a gymnasium.Env whose observations are dicts of numpy arrays:
+  "state"   float32 (D,)       privileged/low-dimensional state (Meta-World's 39-D vector; object poses in robosuite)
+  "proprio" float32 (P,)       proprioception (end-effector position, gripper opening, ...)
+  "image"   uint8  (H, W, 3)   optional agent-view RGB frame, only present when the task renders one
+  "eef_pos" float32 (3,)       end-effector position (for traces), always present
+and whose `info` after every step carries "success" (bool) and "subgoals" (int, sub-goals reached so far).
+"""
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+# Evaluation and demonstration seeds live in disjoint ranges, so no demonstration episode is ever evaluated.
+SPLIT_OFFSETS = {"eval": 0, "demo": 1_000_000}
+
+
+def episode_seed(suite: str, task: str, split: str, episode: int) -> int:
+    """Deterministic per-episode seed; the same (suite, task, split, episode) always gives the same initial state."""
+    if split not in SPLIT_OFFSETS:
+        raise ValueError(f"unknown split {split!r}; valid: {sorted(SPLIT_OFFSETS)}")
+    if episode < 0 or episode >= 1_000_000:
+        raise ValueError(f"episode index {episode} out of range [0, 1000000)")
+    task_salt = zlib.crc32(f"{suite}/{task}".encode()) % 1000
+    return SPLIT_OFFSETS[split] + episode * 1000 + task_salt
+
+
+class Expert(Protocol):
+    def reset(self) -> None: ...
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+@dataclass
+class Task:
+    name: str
+    instruction: str
+    max_steps: int
+    n_subgoals: int
+    make_env: Callable[[], Any]          # -> gymnasium.Env; reset(seed=episode_seed(...)) fixes the initial state
+    make_expert: Callable[[], Expert]    # scripted expert on privileged state
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class Suite:
+    name: str
+    action_dim: int
+    tasks: dict[str, Task]
+    binary_action_dims: tuple[int, ...] = ()   # dims tokenized as open/close (e.g. a robosuite gripper)
+    has_image: bool = False
+    n_init_states: int | None = None            # fixed initial states (LIBERO-style); None = any seed
+
+    def task(self, name: str) -> Task:
+        if name not in self.tasks:
+            raise KeyError(f"unknown task {name!r} in suite {self.name!r}; valid: {', '.join(self.tasks)}")
+        return self.tasks[name]
+
+    def seed(self, task: str, split: str, episode: int) -> int:
+        self.task(task)
+        if self.n_init_states is not None and split == "eval" and not 0 <= episode < self.n_init_states:
+            raise ValueError(f"initial-state index {episode} out of range for suite {self.name!r}: "
+                             f"valid 0..{self.n_init_states - 1}")
+        return episode_seed(self.name, task, split, episode)
