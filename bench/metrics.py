@@ -1,0 +1,67 @@
+"""Decoder metrics, computed from any DecodeResult the same way for every decoder (DESIGN.md, metric definitions).
+
+- iterations: forward passes after prefill for one chunk (AR: n-1, since the first token comes from the prefill
+  logits; Jacobi: including the confirming pass).
+- fixed tokens: positions that reach their final value at a pass when some earlier position is still wrong, and keep
+  it to the end (CLLM's stationary tokens). The initial guess (row 0) does not count as reaching a value.
+- fast-forward: tokens gained by the correct prefix beyond one per pass, summed over passes.
+- agreement with AR: share of output tokens equal to greedy AR's on the same prefix; action L1 to AR's action.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def _np(x):
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def fixed_tokens(trajectory, passes) -> np.ndarray:
+    """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed-token counts; the final value is row `passes`."""
+    traj, passes = _np(trajectory), _np(passes)
+    out = np.zeros(len(traj), dtype=np.int64)
+    for b, (tr, p) in enumerate(zip(traj, passes)):
+        tr = tr[: p + 1]
+        correct = tr == tr[-1]                                         # (p+1, n)
+        kept = np.flip(np.cumprod(np.flip(correct, 0), 0), 0).astype(bool)  # correct from row t to the end
+        t_reach = np.argmax(kept[1:], axis=0) + 1 if p > 0 else np.zeros(tr.shape[1], dtype=int)
+        wrong = ~correct
+        earlier_wrong = np.cumsum(wrong, axis=1) - wrong > 0          # some position j < i wrong, per row
+        out[b] = int(earlier_wrong[t_reach, np.arange(tr.shape[1])].sum()) if p > 0 else 0
+    return out
+
+
+def correct_prefix(trajectory, passes) -> list[np.ndarray]:
+    """Per element, the length of the leading run equal to the final value after each row."""
+    traj, passes = _np(trajectory), _np(passes)
+    res = []
+    for tr, p in zip(traj, passes):
+        tr = tr[: p + 1]
+        correct = tr == tr[-1]
+        res.append(np.where(correct.all(1), tr.shape[1], np.argmin(correct, axis=1)))
+    return res
+
+
+def fast_forward(trajectory, passes) -> np.ndarray:
+    return np.array([int(np.maximum(np.diff(c) - 1, 0).sum()) for c in correct_prefix(trajectory, passes)])
+
+
+def agreement(tokens, ref_tokens) -> np.ndarray:
+    return (_np(tokens) == _np(ref_tokens)).mean(axis=1)
+
+
+def action_l1(actions, ref_actions) -> np.ndarray:
+    """Mean absolute difference per batch element, over chunk steps and action dims."""
+    a, r = _np(actions), _np(ref_actions)
+    return np.abs(a - r).reshape(len(a), -1).mean(axis=1)
+
+
+def decode_metrics(result) -> dict[str, np.ndarray]:
+    """Per batch element: iterations, fixed_tokens, fast_forward (zeros where no trajectory was recorded)."""
+    passes = _np(result.forward_passes)
+    if result.trajectory is None:
+        zeros = np.zeros_like(passes)
+        return {"iterations": passes, "fixed_tokens": zeros, "fast_forward": zeros}
+    return {"iterations": passes, "fixed_tokens": fixed_tokens(result.trajectory, passes),
+            "fast_forward": fast_forward(result.trajectory, passes)}

@@ -1,0 +1,97 @@
+"""Decoder contract and registry.
+
+A decoder is two steps on a TokenModel: `prefill(model, prefix, **options) -> (first_logits, state)` (default: the
+model's own prefill; FastV overrides it) and `decode(model, prefilled, n, **options) -> DecodeResult`. Options are
+declared with types and checks, so an unknown decoder or a bad option fails before any work, listing what is valid.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import torch
+
+
+@dataclass
+class DecodeResult:
+    tokens: torch.Tensor                       # (B, n) int64
+    forward_passes: torch.Tensor               # (B,) forward passes after prefill (confirming pass included)
+    trajectory: torch.Tensor | None = None     # (B, R+1, n): row 0 the initial guess, row r the state after pass r;
+                                               # an element that stopped early repeats its last row
+    converged: torch.Tensor | None = None      # (B,) bool, iterative decoders only
+
+
+@dataclass(frozen=True)
+class Option:
+    type: type
+    default: Any
+    check: Callable[[Any], bool] | None = None
+    valid: str = ""                            # human-readable description of valid values
+    help: str = ""
+
+
+@dataclass
+class Decoder:
+    name: str
+    decode: Callable[..., DecodeResult]
+    options: dict[str, Option] = field(default_factory=dict)
+    prefill: Callable | None = None            # None: model.prefill(prefix)
+    help: str = ""
+    iterative: bool = False                    # True when it records a Jacobi trajectory
+
+    def resolve(self, model=None, **given) -> dict:
+        """Validated options with defaults filled in; raises ValueError naming the problem and what is valid."""
+        unknown = sorted(set(given) - set(self.options))
+        if unknown:
+            raise ValueError(f"decoder {self.name!r} has no option(s) {unknown}; valid: "
+                             f"{', '.join(self.options) or 'none'}")
+        out = {}
+        for key, opt in self.options.items():
+            val = given.get(key, opt.default)
+            if val is not None:
+                if opt.type is int:
+                    wrong = isinstance(val, bool) or not isinstance(val, int)
+                elif opt.type is float:
+                    wrong = isinstance(val, bool) or not isinstance(val, (int, float))
+                    val = val if wrong else float(val)
+                else:
+                    wrong = not isinstance(val, opt.type)
+                if wrong:
+                    raise ValueError(f"{self.name}: option {key}={val!r} must be {opt.type.__name__}; "
+                                     f"valid: {opt.valid}")
+                ok = opt.check(val, model) if opt.check is not None else True
+                if not ok:
+                    raise ValueError(f"{self.name}: option {key}={val!r} is invalid; valid: {opt.valid}")
+            out[key] = val
+        return out
+
+    def run(self, model, prefix: dict, n: int | None = None, **options):
+        """prefill + decode with validated options; returns (DecodeResult, prefill seconds, decode seconds)."""
+        import time
+        opts = self.resolve(model, **options)
+        n = model.tokens_per_chunk if n is None else n
+        t0 = time.perf_counter()
+        pre = (self.prefill or _default_prefill)(model, prefix, **opts)
+        t1 = time.perf_counter()
+        res = self.decode(model, pre, n, **opts)
+        return res, t1 - t0, time.perf_counter() - t1
+
+
+def _default_prefill(model, prefix, **_):
+    return model.prefill(prefix)
+
+
+REGISTRY: dict[str, Decoder] = {}
+
+
+def register(dec: Decoder) -> Decoder:
+    if dec.name in REGISTRY:
+        raise ValueError(f"decoder {dec.name!r} registered twice")
+    REGISTRY[dec.name] = dec
+    return dec
+
+
+def get_decoder(name: str) -> Decoder:
+    if name not in REGISTRY:
+        raise KeyError(f"unknown decoder {name!r}; valid: {', '.join(sorted(REGISTRY))}")
+    return REGISTRY[name]

@@ -1,0 +1,70 @@
+"""Checkpoint format: a folder with `model.safetensors` (weights and observation-normalisation buffers) and
+`config.json` (model config, action-tokenizer statistics, instruction tokenizer, training record).
+
+Loading checks what a run depends on and names the file and the mismatch: a missing or corrupt file, weights that do
+not fit the config, a checkpoint of another suite or with another action size than the caller expects.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from .tokenizers import ActionTokenizer, InstructionTokenizer
+from .transformer import ModelConfig, TokenModel
+
+FORMAT = "vla-decode-bench/checkpoint/v1"
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def save_checkpoint(path: str | Path, model: TokenModel, action_tok: ActionTokenizer,
+                    instr_tok: InstructionTokenizer, record: dict | None = None) -> Path:
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to(torch.float32).contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(path / "model.safetensors"))
+    cfg = {"format": FORMAT, "model": model.cfg.to_dict(), "action_tokenizer": action_tok.state_dict(),
+           "instruction_tokenizer": instr_tok.state_dict(), "record": record or {}}
+    (path / "config.json").write_text(json.dumps(cfg, indent=2))
+    return path
+
+
+def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int | None = None,
+                    dtype=torch.float32):
+    """-> (model in eval mode, ActionTokenizer, InstructionTokenizer, config dict)."""
+    path = Path(path)
+    cfg_file, w_file = path / "config.json", path / "model.safetensors"
+    for f in (cfg_file, w_file):
+        if not f.is_file():
+            raise CheckpointError(f"checkpoint file missing: {f} (a checkpoint folder holds config.json and "
+                                  "model.safetensors; train one with `python -m models.train`)")
+    try:
+        cfg = json.loads(cfg_file.read_text())
+        if cfg.get("format") != FORMAT:
+            raise CheckpointError(f"{cfg_file}: format {cfg.get('format')!r}, expected {FORMAT!r}")
+        mcfg = ModelConfig(**cfg["model"])
+        atok = ActionTokenizer.from_state_dict(cfg["action_tokenizer"])
+        itok = InstructionTokenizer(**cfg["instruction_tokenizer"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{cfg_file}: corrupt or incomplete config ({type(e).__name__}: {e})") from e
+    if suite is not None and mcfg.suite != suite:
+        raise CheckpointError(f"{path}: checkpoint was trained for suite {mcfg.suite!r}, not {suite!r}")
+    if action_dim is not None and mcfg.action_dim != action_dim:
+        raise CheckpointError(f"{path}: checkpoint has action_dim {mcfg.action_dim}, the suite needs {action_dim}")
+    if atok.action_dim != mcfg.action_dim:
+        raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}")
+    try:
+        weights = load_file(str(w_file))
+    except Exception as e:  # noqa: BLE001  safetensors raises several error types for damaged files
+        raise CheckpointError(f"{w_file}: cannot read weights ({type(e).__name__}: {e})") from e
+    model = TokenModel(mcfg)
+    try:
+        model.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{w_file}: weights do not match config.json: {str(e).splitlines()[0]} ...") from e
+    return model.to(dtype).eval(), atok, itok, cfg

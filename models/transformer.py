@@ -1,0 +1,270 @@
+"""The transformer token model: a small decoder-only VLA that implements the TokenModel contract (DESIGN.md).
+
+Sequence layout (every prefix in a batch has the same length, so batches need no padding masks):
+    [instruction words (instr_len)] [perception: state tokens, image patches] [proprio (0 or 1)] [action tokens ...]
+The last prefix position predicts the first action token; action token i predicts token i+1.
+
+Positions are learned absolute embeddings added at the input, so a token keeps its original position even after
+FastV removes perception tokens from the cache of the deeper layers (each layer's cache records how many prefix
+entries it dropped, `KVCache.offset`, and logical positions are translated to physical cache rows with it).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class ModelConfig:
+    action_dim: int = 7
+    chunk: int = 4
+    vocab_size: int = 256          # action bins
+    d_model: int = 256
+    n_layers: int = 4
+    n_heads: int = 4
+    ff_mult: int = 3
+    dropout: float = 0.0
+    instr_vocab: int = 1024
+    instr_len: int = 16
+    state_dim: int = 0             # low-dimensional perception, split into tokens of `state_chunk` values
+    state_chunk: int = 3
+    image_size: int = 0            # square RGB camera image; 0 = no camera
+    patch: int = 8
+    proprio_dim: int = 0
+    suite: str = ""
+
+    @property
+    def tokens_per_chunk(self) -> int:
+        return self.action_dim * self.chunk
+
+    @property
+    def n_state_tokens(self) -> int:
+        return math.ceil(self.state_dim / self.state_chunk) if self.state_dim else 0
+
+    @property
+    def n_image_tokens(self) -> int:
+        return (self.image_size // self.patch) ** 2 if self.image_size else 0
+
+    @property
+    def perception(self) -> slice:
+        """Prefix positions holding perception tokens (what FastV may prune)."""
+        return slice(self.instr_len, self.instr_len + self.n_state_tokens + self.n_image_tokens)
+
+    @property
+    def prefix_len(self) -> int:
+        return self.perception.stop + (1 if self.proprio_dim else 0)
+
+    @property
+    def max_len(self) -> int:
+        return self.prefix_len + self.tokens_per_chunk
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class KVCache:
+    """Preallocated per-layer keys/values (B, H, max_len, Dh); `length` is the logical sequence length."""
+    k: list[torch.Tensor]
+    v: list[torch.Tensor]
+    offset: list[int]              # per layer: prefix entries pruned (logical position - physical row)
+    length: int = 0
+    prefix_len: int = 0
+
+    @property
+    def batch(self) -> int:
+        return self.k[0].shape[0]
+
+
+# The FastV hook of prefill: (K, select) where layers >= K see only the kept tokens and `select` maps the attention
+# of the last prefix token at layer K-1, averaged over heads (B, S), to the sorted positions to keep (B, S').
+Prune = tuple[int, Callable[[torch.Tensor], torch.Tensor]]
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d, self.h = cfg.d_model, cfg.n_heads
+        self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
+        self.ff = nn.Sequential(nn.Linear(d, cfg.ff_mult * d), nn.GELU(), nn.Linear(cfg.ff_mult * d, d))
+        self.dropout = cfg.dropout
+
+    def forward(self, x, cache: KVCache | None, layer: int, start: int, want_last_attn: bool = False):
+        B, T, D = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(B, T, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
+        if cache is None:                                  # training: one causal pass, no cache
+            keys, vals, p0 = k, v, 0
+        else:
+            p0 = start - cache.offset[layer]               # physical row of the block's first token
+            cache.k[layer][:, :, p0:p0 + T] = k
+            cache.v[layer][:, :, p0:p0 + T] = v
+            keys, vals = cache.k[layer][:, :, :p0 + T], cache.v[layer][:, :, :p0 + T]
+        if T == 1:
+            mask, causal = None, False
+        elif p0 == 0:
+            mask, causal = None, True
+        else:                                              # block on top of a cache: all of the cache + causal block
+            mask = torch.ones(T, p0 + T, dtype=torch.bool, device=x.device).tril(diagonal=p0)
+            causal = False
+        drop = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, is_causal=causal, dropout_p=drop)
+        last_attn = None
+        if want_last_attn:                                 # FastV's ranking signal; the output above is unchanged
+            s = (q[:, :, -1:] @ keys.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+            last_attn = s.softmax(-1).mean(1).squeeze(1)   # (B, S)
+        x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, T, D)), drop, self.training)
+        x = x + F.dropout(self.ff(self.ln2(x)), drop, self.training)
+        return x, last_attn
+
+
+class TokenModel(nn.Module):
+    """Implements the contract: prefill / forward / truncate / select, vocab_size, tokens_per_chunk."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.instr_emb = nn.Embedding(cfg.instr_vocab, d)
+        self.action_emb = nn.Embedding(cfg.vocab_size, d)
+        self.pos_emb = nn.Embedding(cfg.max_len, d)
+        if cfg.state_dim:
+            self.state_in = nn.Linear(cfg.state_chunk, d)
+            self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+            self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        if cfg.image_size:
+            self.patch_in = nn.Linear(3 * cfg.patch * cfg.patch, d)
+        if cfg.proprio_dim:
+            self.proprio_in = nn.Linear(cfg.proprio_dim, d)
+            self.register_buffer("proprio_mean", torch.zeros(cfg.proprio_dim))
+            self.register_buffer("proprio_std", torch.ones(cfg.proprio_dim))
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, cfg.vocab_size)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, std=0.02)
+            if isinstance(m, nn.Linear) and m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    # -- contract -----------------------------------------------------------------------------------------------
+    @property
+    def vocab_size(self) -> int:
+        return self.cfg.vocab_size
+
+    @property
+    def tokens_per_chunk(self) -> int:
+        return self.cfg.tokens_per_chunk
+
+    @property
+    def n_layers(self) -> int:
+        return self.cfg.n_layers
+
+    @property
+    def perception(self) -> slice:
+        return self.cfg.perception
+
+    @torch.no_grad()
+    def prefill(self, prefix: dict, prune: Prune | None = None) -> tuple[torch.Tensor, KVCache]:
+        """Encode the prefix into a fresh cache; return (logits at the last prefix position (B, V), cache)."""
+        x = self.embed_prefix(prefix)
+        B, S, _ = x.shape
+        cache = self.new_cache(B, x.dtype, x.device)
+        k_layer, select = prune if prune is not None else (-1, None)
+        if prune is not None and not 1 <= k_layer < self.n_layers:
+            raise ValueError(f"prune layer {k_layer} outside 1..{self.n_layers - 1}")
+        for i, blk in enumerate(self.blocks):
+            if i == k_layer:
+                keep = select(last_attn)                        # (B, S') sorted original positions
+                x = x.gather(1, keep.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+                for j in range(i, self.n_layers):
+                    cache.offset[j] = S - keep.shape[1]
+            want = i == k_layer - 1
+            x, last_attn = blk(x, cache, i, cache.offset[i], want_last_attn=want)  # physical row 0
+        cache.length = cache.prefix_len = S
+        return self.head(self.ln_f(x[:, -1])), cache
+
+    @torch.no_grad()
+    def forward(self, tokens: torch.Tensor, state: KVCache, start: int) -> torch.Tensor:
+        """Run action tokens (B, T) at positions start..start+T-1 on the cache (rolled back to `start`) -> (B, T, V)."""
+        T = tokens.shape[1]
+        if start > state.length or start < state.prefix_len:
+            raise ValueError(f"start {start} must lie in [prefix_len={state.prefix_len}, cache length={state.length}]")
+        if start + T > self.cfg.max_len:
+            raise ValueError(f"positions up to {start + T} exceed the model's max_len {self.cfg.max_len}")
+        x = self.action_emb(tokens) + self.pos_emb.weight[start:start + T]
+        for i, blk in enumerate(self.blocks):
+            x, _ = blk(x, state, i, start)
+        state.length = start + T
+        return self.head(self.ln_f(x))
+
+    @staticmethod
+    def truncate(state: KVCache, length: int) -> KVCache:
+        if not state.prefix_len <= length <= state.length:
+            raise ValueError(f"cannot truncate to {length}: valid {state.prefix_len}..{state.length}")
+        state.length = length                # rows beyond `length` are overwritten by the next forward
+        return state
+
+    @staticmethod
+    def select(state: KVCache, rows: torch.Tensor) -> KVCache:
+        """A cache holding only batch rows `rows` (a copy): lets Jacobi drop converged elements from the batch."""
+        return KVCache([k.index_select(0, rows) for k in state.k], [v.index_select(0, rows) for v in state.v],
+                       list(state.offset), state.length, state.prefix_len)
+
+    # -- internals ----------------------------------------------------------------------------------------------
+    def new_cache(self, batch: int, dtype, device) -> KVCache:
+        c = self.cfg
+        shape = (batch, c.n_heads, c.max_len, c.d_model // c.n_heads)
+        return KVCache([torch.empty(shape, dtype=dtype, device=device) for _ in range(c.n_layers)],
+                       [torch.empty(shape, dtype=dtype, device=device) for _ in range(c.n_layers)],
+                       [0] * c.n_layers)
+
+    def embed_prefix(self, prefix: dict) -> torch.Tensor:
+        c, dt = self.cfg, self.pos_emb.weight.dtype
+        instr = prefix["instruction"]
+        if instr.shape[1] != c.instr_len:
+            raise ValueError(f"instruction has {instr.shape[1]} tokens, model expects {c.instr_len}")
+        parts = [self.instr_emb(instr)]
+        if c.state_dim:
+            s = (prefix["state"].to(dt) - self.state_mean) / self.state_std
+            pad = c.n_state_tokens * c.state_chunk - c.state_dim
+            s = F.pad(s, (0, pad)).view(s.shape[0], c.n_state_tokens, c.state_chunk)
+            parts.append(self.state_in(s))
+        if c.image_size:
+            img = prefix["image"]                                        # (B, H, W, 3) uint8
+            B, p = img.shape[0], c.patch
+            if img.shape[1:3] != (c.image_size, c.image_size):
+                raise ValueError(f"image is {tuple(img.shape[1:3])}, model expects {c.image_size}x{c.image_size}")
+            x = img.to(dt) / 127.5 - 1.0
+            x = x.view(B, c.image_size // p, p, c.image_size // p, p, 3).permute(0, 1, 3, 2, 4, 5)
+            parts.append(self.patch_in(x.reshape(B, -1, p * p * 3)))
+        if c.proprio_dim:
+            pr = (prefix["proprio"].to(dt) - self.proprio_mean) / self.proprio_std
+            parts.append(self.proprio_in(pr).unsqueeze(1))
+        x = torch.cat(parts, 1)
+        return x + self.pos_emb.weight[: x.shape[1]]
+
+    def forward_train(self, prefix: dict, actions: torch.Tensor, action_inputs: torch.Tensor | None = None):
+        """Teacher-forced logits (B, n, V) for action tokens; position i is predicted from inputs before it.
+
+        `action_inputs` (default: `actions`) are the tokens fed in, so consistency training can feed a Jacobi state Y
+        and read the predictions at every position in one pass.
+        """
+        inp = actions if action_inputs is None else action_inputs
+        P = self.cfg.prefix_len
+        n = inp.shape[1]
+        x = torch.cat([self.embed_prefix(prefix), self.action_emb(inp[:, :-1]) + self.pos_emb.weight[P:P + n - 1]], 1)
+        for i, blk in enumerate(self.blocks):
+            x, _ = blk(x, None, i, 0)
+        return self.head(self.ln_f(x[:, P - 1:]))
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,351 @@
+"""Collect scripted-expert demonstrations for any suite into a robomimic/LIBERO-style HDF5 file.
+
+    python -m suites.collect --suite metaworld --demos 50 [--tasks a,b] [--out data/metaworld_demos.hdf5]
+
+Layout (robomimic/LIBERO conventions, readable by their loaders):
+    data/                         attrs: total (transitions), env_args (JSON), suite, post_success_steps
+    data/demo_<i>/obs/<key>       (T, ...) one entry per observation key the env returns (state, proprio, eef_pos,
+                                  image when present); obs[t] is the observation the action at t was taken from
+    data/demo_<i>/actions         (T, action_dim) float32, exactly what was sent to env.step
+    data/demo_<i>/rewards, dones  (T,) float32 / uint8 (dones[-1] = 1)
+                                  attrs: task, instruction, seed, episode, success, num_samples, success_step,
+                                  complete (written last: a demo without it was interrupted and is discarded)
+    mask/<task>                   demo names per task (robomimic "filter keys")
+    collect_stats                 JSON string: per-task progress (kept outside data/, whose keys robomimic's
+                                  loader expects to be demos only)
+    file attrs                    suite, env_info (JSON), date, date_modified
+Next to it, <out stem>.expert.json: per-task attempts, successes, rate, mean steps of successful episodes.
+
+Episodes are seeded from the DEMO split (suite.seed(task, "demo", episode)), so no demo layout is ever evaluated.
+Only successful episodes are kept, truncated at the first success step (inclusive) plus `post_success_steps`
+(default 0: the runner ends an episode at its first success, so later states are never seen at evaluation).
+Failed episodes count as attempts; a task stops at n_demos successes or max_attempts_factor * n_demos attempts.
+Resumable: per-task progress is stored in the file after every episode; rerunning continues where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Iterable
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import h5py
+import numpy as np
+
+from . import get_suite
+
+
+def stats_path(out_path: str | os.PathLike) -> Path:
+    return Path(out_path).with_suffix(".expert.json")
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+    out = {}
+    for pkg in ("metaworld", "mujoco", "robosuite", "libero", "gymnasium", "numpy", "h5py"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def _run_episode(env, expert, seed: int, max_steps: int, post_success_steps: int):
+    """One expert rollout. Returns (success, success_step or None, obs list, actions, rewards)."""
+    obs, _ = env.reset(seed=seed)
+    expert.reset()
+    obs_l, act_l, rew_l = [], [], []
+    success_step = None
+    for t in range(max_steps):
+        a = np.asarray(expert.act(obs), dtype=np.float32)
+        obs_l.append(obs)
+        act_l.append(a)
+        obs, r, terminated, truncated, info = env.step(a)
+        rew_l.append(float(r))
+        if success_step is None and info.get("success", False):
+            success_step = t + 1          # number of steps taken when success first held
+        if success_step is not None and t + 1 >= success_step + post_success_steps:
+            break
+        if terminated or truncated:
+            break
+    return success_step is not None, success_step, obs_l, act_l, rew_l
+
+
+def _write_demo(data: h5py.Group, name: str, obs_l, act_l, rew_l, attrs: dict) -> int:
+    g = data.create_group(name)
+    og = g.create_group("obs")
+    for key in obs_l[0]:
+        arr = np.stack([np.asarray(o[key]) for o in obs_l])
+        # images dominate the file size; low-dim arrays are tiny and faster uncompressed
+        kw = {"compression": "gzip", "compression_opts": 4} if arr.dtype == np.uint8 and arr.ndim >= 3 else {}
+        og.create_dataset(key, data=arr, **kw)
+    g.create_dataset("actions", data=np.stack(act_l).astype(np.float32))
+    g.create_dataset("rewards", data=np.asarray(rew_l, dtype=np.float32))
+    dones = np.zeros(len(act_l), dtype=np.uint8)
+    dones[-1] = 1
+    g.create_dataset("dones", data=dones)
+    for k, v in attrs.items():
+        g.attrs[k] = v
+    g.attrs["num_samples"] = len(act_l)
+    g.attrs["complete"] = True            # last: marks the demo as fully written
+    return len(act_l)
+
+
+def _demo_names(data: h5py.Group) -> list[str]:
+    names = [k for k in data.keys() if k.startswith("demo_")]
+    return sorted(names, key=lambda k: int(k.split("_", 1)[1]) if k.split("_", 1)[1].isdigit() else 1 << 62)
+
+
+def _read_stats(f: h5py.File) -> dict:
+    return json.loads(f["collect_stats"][()].tobytes().decode()) if "collect_stats" in f else {}
+
+
+def _write_stats(f: h5py.File, stats: dict) -> None:
+    # A resizable byte dataset rewritten in place: deleting and recreating an object every episode would leak
+    # file space (HDF5 does not reclaim it across sessions).
+    b = np.frombuffer(json.dumps(stats).encode(), dtype=np.uint8)
+    if "collect_stats" not in f:
+        f.create_dataset("collect_stats", shape=(0,), maxshape=(None,), dtype=np.uint8, chunks=(4096,))
+    ds = f["collect_stats"]
+    ds.resize((len(b),))
+    ds[:] = b
+
+
+def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int) -> h5py.File:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and overwrite:
+        out.unlink()
+    if out.exists():
+        f = h5py.File(out, "a")
+        if f.attrs.get("suite") != suite.name:
+            f.close()
+            raise ValueError(f"{out} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}; "
+                             f"use another --out or --overwrite")
+        data = f["data"]
+        old = int(data.attrs.get("post_success_steps", post_success_steps))
+        if old != post_success_steps:
+            f.close()
+            raise ValueError(f"{out} was collected with post_success_steps={old}; resume with the same value "
+                             f"or use --overwrite")
+        for name in _demo_names(data):   # drop demos whose writing was interrupted
+            if not data[name].attrs.get("complete", False):
+                del data[name]
+        return f
+    f = h5py.File(out, "w")
+    f.attrs["suite"] = suite.name
+    f.attrs["env_info"] = json.dumps({"suite": suite.name, "action_dim": suite.action_dim,
+                                      "binary_action_dims": list(suite.binary_action_dims),
+                                      "has_image": suite.has_image, "versions": _versions()})
+    f.attrs["date"] = _dt.datetime.now().isoformat(timespec="seconds")
+    data = f.create_group("data")
+    data.attrs["suite"] = suite.name
+    data.attrs["env_args"] = json.dumps({"env_name": suite.name, "type": "vla-decode-bench", "env_kwargs": {}})
+    data.attrs["post_success_steps"] = post_success_steps
+    data.attrs["total"] = 0
+    _write_stats(f, {})
+    return f
+
+
+def _finalize(f: h5py.File, stats: dict) -> None:
+    data = f["data"]
+    names = _demo_names(data)
+    data.attrs["total"] = int(sum(int(data[n].attrs["num_samples"]) for n in names))
+    if "mask" in f:
+        del f["mask"]
+    by_task: dict[str, list[str]] = {}
+    for n in names:
+        by_task.setdefault(str(data[n].attrs["task"]), []).append(n)
+    mask = f.create_group("mask")
+    for task, ns in by_task.items():
+        mask.create_dataset(task, data=np.array(ns, dtype="S"))
+    f.attrs["date_modified"] = _dt.datetime.now().isoformat(timespec="seconds")
+    _write_stats(f, stats)
+
+
+def _new_stats(first_episode: int) -> dict:
+    return {"attempts": 0, "successes": 0, "success_steps": [], "failed_seeds": [], "next_episode": first_episode}
+
+
+def _reconcile(stats: dict, data: h5py.Group, names: list[str], seed_offset: int) -> None:
+    """Make the stats agree with the demos actually in the file (a kill can land between writing a demo and
+    writing the stats, and interrupted demos were dropped)."""
+    per_task: dict[str, list] = {}
+    for n in names:
+        a = data[n].attrs
+        per_task.setdefault(str(a["task"]), []).append((int(a["episode"]), int(a["success_step"])))
+    for task in set(stats) | set(per_task):
+        s = stats.setdefault(task, _new_stats(seed_offset))
+        eps = per_task.get(task, [])
+        s["successes"] = len(eps)
+        s["success_steps"] = [st for _, st in sorted(eps)]
+        if eps:
+            s["next_episode"] = max(s["next_episode"], max(e for e, _ in eps) + 1)
+        s["attempts"] = max(s["attempts"], s["successes"] + len(s["failed_seeds"]))
+
+
+def _summary(stats: dict) -> dict:
+    out = {}
+    for task, s in stats.items():
+        steps = s["success_steps"]
+        out[task] = {"attempts": s["attempts"], "successes": s["successes"],
+                     "rate": s["successes"] / s["attempts"] if s["attempts"] else 0.0,
+                     "mean_steps": float(np.mean(steps)) if steps else None,
+                     "failed_seeds": s["failed_seeds"]}
+    return out
+
+
+def format_table(summary: dict) -> str:
+    lines = [f"{'task':24s} {'attempts':>8s} {'successes':>9s} {'rate':>6s} {'mean steps':>10s}"]
+    for task, s in summary.items():
+        ms = f"{s['mean_steps']:.1f}" if s["mean_steps"] is not None else "-"
+        lines.append(f"{task:24s} {s['attempts']:8d} {s['successes']:9d} {s['rate']:6.2f} {ms:>10s}")
+    return "\n".join(lines)
+
+
+def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 50,
+            out_path: str | os.PathLike | None = None, seed_offset: int = 0, max_attempts_factor: float = 3.0,
+            post_success_steps: int = 0, overwrite: bool = False, progress: bool = True) -> dict[str, Any]:
+    """Collect up to n_demos successful expert demos per task; returns the per-task expert summary
+    ({task: {attempts, successes, rate, mean_steps, failed_seeds}}) and writes it to stats_path(out_path)."""
+    from tqdm import tqdm
+
+    suite = get_suite(suite_name)
+    task_names = list(tasks) if tasks else list(suite.tasks)
+    for t in task_names:
+        suite.task(t)                       # KeyError listing valid names before any work
+    out = Path(out_path or f"data/{suite_name}_demos.hdf5")
+    max_attempts = int(np.ceil(max_attempts_factor * n_demos))
+
+    f = _open_output(out, suite, overwrite, post_success_steps)
+    try:
+        data = f["data"]
+        stats = _read_stats(f)
+        names = _demo_names(data)
+        next_idx = (max(int(n.split("_")[1]) for n in names) + 1) if names else 0
+        have = {t: 0 for t in task_names}
+        for n in names:
+            t = str(data[n].attrs["task"])
+            if t in have:
+                have[t] += 1
+        _reconcile(stats, data, names, seed_offset)
+        bar = tqdm(total=n_demos * len(task_names), initial=sum(min(h, n_demos) for h in have.values()),
+                   unit="demo", disable=not progress, mininterval=2.0, dynamic_ncols=True)
+        for tname in task_names:
+            task = suite.task(tname)
+            s = stats.setdefault(tname, _new_stats(seed_offset))
+            if have[tname] >= n_demos or s["attempts"] >= max_attempts:
+                continue
+            env, expert = task.make_env(), task.make_expert()
+            try:
+                while have[tname] < n_demos and s["attempts"] < max_attempts:
+                    episode = s["next_episode"]
+                    seed = suite.seed(tname, "demo", episode)
+                    ok, sstep, obs_l, act_l, rew_l = _run_episode(env, expert, seed, task.max_steps,
+                                                                  post_success_steps)
+                    s["attempts"] += 1
+                    s["next_episode"] = episode + 1
+                    if ok:
+                        _write_demo(data, f"demo_{next_idx}", obs_l, act_l, rew_l,
+                                    {"task": tname, "instruction": task.instruction, "seed": seed,
+                                     "episode": episode, "success": True, "success_step": sstep})
+                        next_idx += 1
+                        have[tname] += 1
+                        s["successes"] = have[tname]
+                        s["success_steps"].append(sstep)
+                        bar.update(1)
+                    else:
+                        s["failed_seeds"].append(seed)
+                    _write_stats(f, stats)
+                    f.flush()   # a kill loses at most the current episode
+                    bar.set_postfix_str(f"{tname} {have[tname]}/{s['attempts']}", refresh=False)
+            finally:
+                env.close()
+        bar.close()
+        _finalize(f, stats)
+    finally:
+        f.close()
+
+    summary = {t: v for t, v in _summary(stats).items() if t in task_names}
+    full = _summary(stats)
+    stats_path(out).write_text(json.dumps({"suite": suite_name, "hdf5": str(out), "n_demos": n_demos,
+                                           "post_success_steps": post_success_steps, "tasks": full}, indent=2))
+    return summary
+
+
+def load_demos(path: str | os.PathLike, tasks: Iterable[str] | None = None,
+               obs_keys: Iterable[str] | None = None) -> list[dict[str, Any]]:
+    """Read demos as [{name, obs: {key: array}, actions, task, instruction, seed, success}].
+
+    Also reads plain robomimic/LIBERO files: a missing task falls back to the file name (LIBERO's
+    "<task>_demo.hdf5"), a missing instruction to data.attrs["problem_info"]["language_instruction"]."""
+    path = Path(path)
+    want_tasks = set(tasks) if tasks is not None else None
+    keys = list(obs_keys) if obs_keys is not None else None
+    out = []
+    with h5py.File(path, "r") as f:
+        data = f["data"]
+        default_task = path.stem.removesuffix("_demo")
+        default_instr = ""
+        if "problem_info" in data.attrs:
+            try:
+                default_instr = json.loads(data.attrs["problem_info"]).get("language_instruction", "")
+            except (TypeError, ValueError):
+                pass
+        if not default_instr:
+            default_instr = default_task.replace("_", " ")
+        for name in _demo_names(data):
+            g = data[name]
+            if "complete" in g.attrs and not g.attrs["complete"]:
+                continue
+            task = _attr_str(g.attrs.get("task", default_task))
+            if want_tasks is not None and task not in want_tasks:
+                continue
+            og = g["obs"] if "obs" in g else {}
+            obs = {k: og[k][()] for k in og.keys() if keys is None or k in keys}
+            seed = g.attrs.get("seed")
+            succ = g.attrs.get("success")
+            out.append({"name": name, "obs": obs, "actions": np.asarray(g["actions"][()], dtype=np.float32),
+                        "task": task, "instruction": _attr_str(g.attrs.get("instruction", default_instr)),
+                        "seed": int(seed) if seed is not None else None,
+                        "success": bool(succ) if succ is not None else None})
+    return out
+
+
+def _attr_str(v) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", required=True)
+    p.add_argument("--demos", type=int, default=50, help="successful demos per task")
+    p.add_argument("--tasks", default="", help="comma-separated task names (default: all)")
+    p.add_argument("--out", default=None, help="output HDF5 (default data/<suite>_demos.hdf5)")
+    p.add_argument("--seed-offset", type=int, default=0, help="first demo-split episode index for new tasks")
+    p.add_argument("--max-attempts-factor", type=float, default=3.0, help="give up after factor*demos attempts")
+    p.add_argument("--post-success-steps", type=int, default=0, help="extra steps kept after first success")
+    p.add_argument("--overwrite", action="store_true", help="delete an existing output file instead of resuming")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    tasks = [t.strip() for t in a.tasks.split(",") if t.strip()] or None
+    out = a.out or f"data/{a.suite}_demos.hdf5"
+    import time
+    t0 = time.time()
+    summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,
+                      max_attempts_factor=a.max_attempts_factor, post_success_steps=a.post_success_steps,
+                      overwrite=a.overwrite, progress=not a.no_progress)
+    print(format_table(summary))
+    print(f"wrote {out} and {stats_path(out)} in {time.time() - t0:.1f} s")
+    short = [t for t, s in summary.items() if s["successes"] < a.demos]
+    if short:
+        print(f"WARNING: fewer than {a.demos} demos for: {', '.join(short)}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
