@@ -19,15 +19,20 @@ COLORS = {
     "wood": (0.55, 0.35, 0.18, 1), "white": (0.9, 0.9, 0.88, 1), "grey": (0.5, 0.5, 0.52, 1),
     "dark": (0.25, 0.2, 0.15, 1),
 }
+CUBE_HALF = 0.022
 XML_OBJECTS = {"can": (CanObject, "red"), "milk": (MilkObject, "white"), "bread": (BreadObject, "orange"),
                "lemon": (LemonObject, "yellow")}
-CUBE_HALF = 0.022
 
 # Fixture dimensions (metres, half sizes unless noted); predicates and experts read these too.
 BIN_SIZE = (0.18, 0.18, 0.07)          # full outer size
 PLATE_RADIUS, PLATE_HALF_H = 0.075, 0.006
-DRAWER = dict(cab=(0.10, 0.12, 0.055), wall=0.008, box=(0.085, 0.105, 0.035), travel=0.14, handle_gap=0.045)
+DRAWER = dict(cab=(0.10, 0.12, 0.055), wall=0.008, box=(0.085, 0.105, 0.035), travel=0.14, handle_gap=0.09)
 LIDBOX = dict(outer=(0.075, 0.075, 0.04), wall=0.008, travel=0.16, knob=0.016)
+KNOB_HALF_H = 0.012   # the knob stands on the lid plate; k above is the lid body's half height budget
+# Local AABB (z_lo, z_hi, horizontal half width) of each movable kind; the expert plans grasps from these and a
+# test checks them against the compiled model.
+KIND_EXTENT = {"cube": (-CUBE_HALF, CUBE_HALF, CUBE_HALF), "can": (-0.0404, 0.0398, 0.026),
+               "milk": (-0.0610, 0.0830, 0.020), "lemon": (-0.0216, 0.0218, 0.020), "bread": (-0.0233, 0.0247, 0.020)}
 
 
 def cube(name: str, color: str) -> BoxObject:
@@ -119,7 +124,8 @@ def lidbox_fixture(name="box"):
     lt = 0.005
     add_to_dict(lid, geom_types="box", geom_locations=(0, 0, -k), geom_quats=(1, 0, 0, 0), geom_sizes=(ox, oy, lt),
                 geom_names="plate", geom_rgbas=COLORS["purple"], geom_frictions=(1, 0.005, 0.0001))
-    add_to_dict(lid, geom_types="box", geom_locations=(0, -oy + 0.03, lt), geom_quats=(1, 0, 0, 0), geom_sizes=(0.03, 0.012, k - lt),
+    add_to_dict(lid, geom_types="box", geom_locations=(0, -oy + 0.03, -k + lt + KNOB_HALF_H), geom_quats=(1, 0, 0, 0),
+                geom_sizes=(0.03, 0.012, KNOB_HALF_H),
                 geom_names="knob", geom_rgbas=COLORS["dark"], geom_frictions=(1, 0.005, 0.0001))
     lid.update(name="lid", total_size=(ox, oy, k + lt), locations_relative_to_center=True, obj_types="all",
                density=200, joints=None)

@@ -1,0 +1,35 @@
+# vla-decode-bench. `make bench` and `make test` set everything up on a fresh clone (CPU only, no downloads at run time).
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+SUITE   ?= metaworld
+EPISODES ?= 10
+WORKERS ?= 0
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup test bench bench-decoders bench-regress baseline clean
+
+$(BIN)/.installed: pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first, pinned to the CPU build: a plain `torch` requirement would pull a multi-GB CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+setup: $(BIN)/.installed
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+# The comparison table: every decoder on every task of $(SUITE), same episodes for every method.
+bench: setup
+	$(BIN)/python -m bench.run --suite $(SUITE) --preset bench --episodes $(EPISODES) --workers $(WORKERS) \
+		--out results/$(SUITE)/bench
+
+bench-decoders: setup
+	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out results/micro
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,90 @@
+"""A method is a decoder with its options on a model (teacher, student or a checkpoint path).
+
+`consistency` and `ceed` are names for the seed's rows, not new algorithms: Jacobi to convergence on the consistency-
+distilled student, and early exit (sigma 16 by default; 8 is CEED-Turbo) on it. `early_exit` without --model uses
+the student when the suite ships one (that is CEED) and the teacher otherwise; the model used is in every row.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from decoders import REGISTRY, get_decoder
+
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
+ALIASES = {"consistency": ("jacobi", {}, "student"), "ceed": ("early_exit", {"sigma": 16}, "student")}
+
+
+@dataclass(frozen=True)
+class Method:
+    decoder: str
+    options: tuple = field(default=())          # sorted (key, value) pairs: hashable and stable
+    model: str = "teacher"
+    alias: str | None = None
+    policy: str = "token"                       # token | expert | random (same interface, same runner)
+
+    @property
+    def label(self) -> str:
+        if self.policy != "token":
+            return self.policy
+        name = self.alias or self.decoder
+        opts = ",".join(f"{k}={v}" for k, v in self.options if k not in ("init", "seed") or self.alias is None)
+        return f"{name}({opts})@{Path(self.model).name if '/' in self.model else self.model}" if opts else \
+            f"{name}@{Path(self.model).name if '/' in self.model else self.model}"
+
+    @property
+    def opts(self) -> dict:
+        return dict(self.options)
+
+
+def checkpoint_path(suite: str, model: str) -> Path:
+    if model in ("teacher", "student"):
+        return CHECKPOINTS / suite / model
+    return Path(model)
+
+
+def has_student(suite: str) -> bool:
+    return (checkpoint_path(suite, "student") / "config.json").is_file()
+
+
+def make_method(suite: str, decoder: str, options: dict | None = None, model: str | None = None) -> Method:
+    options = dict(options or {})
+    alias = None
+    if decoder in ("expert", "random"):
+        return Method(decoder, (), "-", None, policy=decoder)
+    if decoder in ALIASES:
+        alias, (decoder, preset, default_model) = decoder, ALIASES[decoder]
+        options = {**preset, **options}
+        if model is None:
+            if not has_student(suite):
+                raise FileNotFoundError(f"{alias!r} needs the consistency-distilled student of suite {suite!r} "
+                                        f"({checkpoint_path(suite, 'student')}); train it with "
+                                        f"`python -m models.distill --suite {suite}`")
+            model = default_model
+    elif decoder not in REGISTRY:
+        raise KeyError(f"unknown decoder {decoder!r}; valid: {', '.join(sorted([*REGISTRY, *ALIASES]))}")
+    if model is None:
+        model = "student" if decoder == "early_exit" and has_student(suite) else "teacher"
+    get_decoder(decoder).resolve(None, **options)        # fail fast on bad options, before any episode runs
+    return Method(decoder, tuple(sorted(options.items())), model, alias)
+
+
+def preset(name: str, suite: str) -> list[Method]:
+    """bench: the comparison table; table7: exit points x {teacher, student} (the seed's appendix table)."""
+    if name == "bench":
+        ms = [make_method(suite, "ar", model="teacher"), make_method(suite, "jacobi", model="teacher")]
+        ms += [make_method(suite, "early_exit", {"sigma": s}, "teacher") for s in (16, 12, 8, 4)]
+        ms.append(make_method(suite, "fastv", {"k": 2, "ratio": 0.5}, "teacher"))
+        if has_student(suite):
+            ms += [make_method(suite, "consistency"), make_method(suite, "ceed"),
+                   make_method(suite, "ceed", {"sigma": 8})]
+        return ms
+    if name == "table7":
+        if not has_student(suite):
+            raise FileNotFoundError(f"preset table7 needs the student of suite {suite!r}")
+        ms = []
+        for model in ("teacher", "student"):
+            ms.append(make_method(suite, "jacobi", model=model))
+            ms += [make_method(suite, "early_exit", {"sigma": s}, model) for s in (16, 12, 8, 4)]
+        return [make_method(suite, "ar", model="teacher")] + ms
+    raise KeyError(f"unknown preset {name!r}; valid: bench, table7")

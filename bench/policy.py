@@ -1,0 +1,122 @@
+"""The common policy interface: reset(task), act(observation) -> action chunk (steps, action_dim), `last` record.
+
+The token-model policy is model + tokenizers + decoder; the scripted expert and a random policy implement the same
+interface, so the runner treats them alike. An adapter to an outside model needs only these three members.
+"""
+from __future__ import annotations
+
+import time
+import zlib
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from bench.metrics import action_l1, agreement, decode_metrics
+from decoders import get_decoder
+from models.data import to_prefix, tokens_to_actions
+
+
+class Policy(Protocol):
+    name: str
+    needs_image: bool
+    last: dict | None            # the record of the last act() call (latency, iterations, trajectory, ...)
+
+    def reset(self, task) -> None: ...
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+class TokenPolicy:
+    """A token model decoded by a registered decoder. Latency covers the whole act() call: observation encoding,
+    prefill, decoding and detokenizing. `check_ar` also decodes greedily with AR on the same prefix (outside the
+    timed region) and records agreement and action L1."""
+
+    def __init__(self, model, action_tok, instr_tok, decoder: str, options: dict | None = None,
+                 check_ar: bool = False, seed: int = 0, name: str | None = None):
+        self.model, self.action_tok, self.instr_tok = model, action_tok, instr_tok
+        self.decoder = get_decoder(decoder)
+        self.options = self.decoder.resolve(model, **(options or {}))
+        self.check_ar, self.seed = check_ar, seed
+        self.name = name or decoder
+        self.needs_image = bool(model.cfg.image_size)
+        self.keys = [k for k, on in (("state", model.cfg.state_dim), ("proprio", model.cfg.proprio_dim),
+                                     ("image", model.cfg.image_size)) if on]
+        self.last, self._instr, self._salt, self._calls = None, None, 0, 0
+
+    def reset(self, task, episode_seed: int = 0) -> None:
+        self._instr = self.instr_tok.encode(task.instruction)[None]
+        # Per-call seeds for random initial guesses: a function of (run seed, episode, call), so runs are repeatable
+        # and resumable whatever the worker or order.
+        self._salt = zlib.crc32(f"{self.seed}/{task.name}/{episode_seed}".encode())
+        self._calls = 0
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        t0 = time.perf_counter()
+        batch = {"instruction": self._instr}
+        for k in self.keys:
+            batch[k] = np.asarray(obs[k])[None]
+        prefix = to_prefix(batch)
+        opts = dict(self.options)
+        if "seed" in opts:
+            opts["seed"] = (self._salt + self._calls) % 2**31
+        res, prefill_s, decode_s = self.decoder.run(self.model, prefix, **opts)
+        actions = tokens_to_actions(self.action_tok, res.tokens, self.model.cfg.action_dim)[0]
+        latency = time.perf_counter() - t0
+        m = {k: int(v[0]) for k, v in decode_metrics(res).items()}
+        self.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s,
+                     "tokens": int(res.tokens.shape[1]), "actions": int(actions.shape[0]), **m,
+                     "converged": None if res.converged is None else bool(res.converged[0]),
+                     "token_ids": res.tokens[0].numpy(),
+                     "trajectory": None if res.trajectory is None else res.trajectory[0].numpy()}
+        if self.check_ar:
+            ar, _, _ = get_decoder("ar").run(self.model, prefix)
+            ar_actions = tokens_to_actions(self.action_tok, ar.tokens, self.model.cfg.action_dim)
+            self.last["agreement_ar"] = float(agreement(res.tokens, ar.tokens)[0])
+            self.last["action_l1_ar"] = float(action_l1(actions[None], ar_actions)[0])
+        self._calls += 1
+        return actions
+
+
+class ExpertPolicy:
+    """The task's scripted expert (privileged state), one action per call."""
+    needs_image = False
+
+    def __init__(self, name: str = "expert"):
+        self.name, self.last, self._expert = name, None, None
+
+    def reset(self, task, episode_seed: int = 0) -> None:
+        self._expert = task.make_expert()
+        self._expert.reset()
+
+    def act(self, obs):
+        t0 = time.perf_counter()
+        a = np.asarray(self._expert.act(obs), dtype=np.float32)[None]
+        self.last = {"latency_s": time.perf_counter() - t0, "tokens": 0, "actions": 1}
+        return a
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1]: the floor every success rate should clear."""
+    needs_image = False
+
+    def __init__(self, action_dim: int, chunk: int = 1, seed: int = 0, name: str = "random"):
+        self.action_dim, self.chunk, self.seed, self.name, self.last = action_dim, chunk, seed, name, None
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, task, episode_seed: int = 0) -> None:
+        self._rng = np.random.default_rng([self.seed, episode_seed])
+
+    def act(self, obs):
+        t0 = time.perf_counter()
+        a = self._rng.uniform(-1, 1, (self.chunk, self.action_dim)).astype(np.float32)
+        self.last = {"latency_s": time.perf_counter() - t0, "tokens": 0, "actions": self.chunk}
+        return a
+
+
+def warm_up(policy, obs: dict, calls: int = 3) -> None:
+    """Explicit warm-up calls (their timings are discarded; no timed call is ever dropped)."""
+    for _ in range(calls):
+        policy.act(obs)
+    policy.last = None
+
+

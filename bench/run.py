@@ -1,0 +1,242 @@
+"""The benchmark runner: python -m bench.run --suite metaworld --decoder early_exit --sigma 8
+
+Runs every (method, task, episode) on the same evaluation episodes (seeds from the suite, disjoint from the
+demonstrations), process-parallel, and writes one folder per run: episodes.parquet, decodes.parquet, meta.json,
+summary.md / summary.csv, plots, and with --trace one Rerun .rrd per episode. See --list for what exists.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import re
+import resource
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from .env_info import environment
+from .journal import Journal
+from .methods import ALIASES, checkpoint_path, make_method, preset
+
+WARMUP_CALLS = 3
+_W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
+
+
+def _init_worker(cfg: dict) -> None:
+    import torch
+    torch.set_num_threads(cfg["threads_per_worker"])
+    from suites import get_suite
+    _W.clear()
+    _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, warm=set())
+
+
+def build_policy(method, suite, check_ar: bool, seed: int):
+    from .policy import ExpertPolicy, RandomPolicy, TokenPolicy
+    if method.policy == "expert":
+        return ExpertPolicy()
+    if method.policy == "random":
+        return RandomPolicy(suite.action_dim, chunk=4, seed=seed)
+    from models.checkpoint import load_checkpoint
+    model, atok, itok, _ = load_checkpoint(checkpoint_path(suite.name, method.model), suite=suite.name,
+                                           action_dim=suite.action_dim)
+    return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
+                       name=method.label)
+
+
+def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
+    from .rollout import run_episode
+    mi, task_name, episode = job
+    cfg, suite = _W["cfg"], _W["suite"]
+    method = cfg["methods"][mi]
+    task = suite.task(task_name)
+    if task_name not in _W["envs"]:
+        _W["envs"][task_name] = task.make_env()
+    if mi not in _W["policies"]:
+        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"])
+    policy, env = _W["policies"][mi], _W["envs"][task_name]
+    seed = suite.seed(task_name, "eval", episode)
+    trace = None
+    if cfg["trace"]:
+        from .trace import EpisodeTrace
+        path = Path(cfg["out"]) / "traces" / _safe(method.label) / f"{task_name}_ep{episode:03d}.rrd"
+        trace = EpisodeTrace(path, f"{method.label}/{task_name}/{episode}", task.instruction,
+                             {"method": method.label, "task": task_name, "episode": episode, "seed": seed},
+                             has_camera=getattr(policy, "needs_image", False))
+    warm = 0 if mi in _W["warm"] or method.policy != "token" else WARMUP_CALLS
+    ep, decs = run_episode(env, policy, task, seed, trace, warmup_calls=warm)
+    _W["warm"].add(mi)
+    key = {"method": method.label, "task": task_name, "episode": episode}
+    ep = {"suite": suite.name, **key, "seed": seed, "decoder": method.alias or method.decoder,
+          "sigma": method.opts.get("sigma"), "model": method.model, "options": json.dumps(method.opts), **ep,
+          "worker_pid": os.getpid(), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return ep, [{**key, **d} for d in decs]
+
+
+def _safe(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", s)
+
+
+def list_everything() -> str:
+    from decoders import REGISTRY
+    from suites import SUITES, get_suite
+    lines = ["suites and tasks:"]
+    for name in SUITES:
+        try:
+            s = get_suite(name)
+            lines.append(f"  {name}: " + ", ".join(s.tasks))
+        except Exception as e:  # noqa: BLE001  (a suite that cannot load here is listed with its reason)
+            lines.append(f"  {name}: (unavailable: {type(e).__name__}: {e})")
+    lines.append("decoders and options:")
+    for name, d in sorted(REGISTRY.items()):
+        opts = "; ".join(f"{k} ({o.valid}, default {o.default})" for k, o in d.options.items()) or "no options"
+        lines.append(f"  {name}: {d.help}. Options: {opts}")
+    for name, (dec, opts, model) in ALIASES.items():
+        lines.append(f"  {name}: {dec} {opts or ''} on the {model} (consistency-distilled) checkpoint")
+    lines.append("  expert, random: the scripted expert / uniform random actions (same policy interface)")
+    lines.append("presets: bench (the comparison table), table7 (exit points x teacher/student)")
+    return "\n".join(lines)
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", default="metaworld")
+    ap.add_argument("--decoder", default="ar", help="a decoder, consistency, ceed, expert or random (see --list)")
+    ap.add_argument("--preset", help="a list of methods instead of one decoder: bench | table7")
+    ap.add_argument("--sigma", type=int, help="early exit point (early_exit, ceed)")
+    ap.add_argument("--init", help="Jacobi initial guess: random | zeros")
+    ap.add_argument("--fastv-k", type=int, help="FastV layer K")
+    ap.add_argument("--fastv-ratio", type=float, help="FastV share of perception tokens pruned")
+    ap.add_argument("--model", help="teacher | student | a checkpoint folder (default: see --list)")
+    ap.add_argument("--tasks", help="comma-separated task names (default: all tasks of the suite)")
+    ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
+    ap.add_argument("--first-episode", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="policy seed (Jacobi's random initial guesses)")
+    ap.add_argument("--out", help="run folder (default runs/<suite>/<date>_<decoder>)")
+    ap.add_argument("--workers", type=int, default=0, help="parallel episode processes (0 = all cores)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads per worker (1: several threads per process oversubscribe a loaded machine)")
+    ap.add_argument("--trace", action="store_true", help="write one Rerun .rrd per episode")
+    ap.add_argument("--check-ar", action="store_true", help="also decode with AR on every prefix (agreement, L1)")
+    ap.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
+    ap.add_argument("--list", action="store_true", help="list suites, tasks, decoders and their options")
+    ap.add_argument("--no-plots", action="store_true")
+    return ap.parse_args(argv)
+
+
+def resolve_methods(a) -> list:
+    if a.preset:
+        return preset(a.preset, a.suite)
+    opts = {k: v for k, v in (("sigma", a.sigma), ("init", a.init), ("k", a.fastv_k), ("ratio", a.fastv_ratio))
+            if v is not None}
+    return [make_method(a.suite, a.decoder, opts, a.model)]
+
+
+def main(argv=None) -> int:
+    a = parse_args(sys.argv[1:] if argv is None else argv)
+    if a.list:
+        print(list_everything())
+        return 0
+    from suites import get_suite
+    try:
+        suite = get_suite(a.suite)
+        tasks = a.tasks.split(",") if a.tasks else list(suite.tasks)
+        for t in tasks:
+            suite.task(t)
+        if a.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {a.episodes}")
+        for t in tasks:                                        # validates the episode range (fixed init states)
+            suite.seed(t, "eval", a.first_episode)
+            suite.seed(t, "eval", a.first_episode + a.episodes - 1)
+        methods = resolve_methods(a)
+    except (KeyError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+        return 2
+    out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or a.decoder}")
+    if (out / "episodes.jsonl").exists() and not a.resume:
+        print(f"error: {out} already holds a run; pass --resume to complete it or choose another --out",
+              file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    workers = a.workers or os.cpu_count() or 1
+    config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
+              "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
+              "workers": workers, "threads_per_worker": a.threads, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
+    meta_path = out / "meta.json"
+    if a.resume and meta_path.exists():
+        old = json.loads(meta_path.read_text())["config"]
+        if old["suite"] != a.suite or old["methods"] != config["methods"]:
+            print(f"error: --resume with another suite or method list than the run in {out} "
+                  f"(was {old['suite']}: {old['methods']})", file=sys.stderr)
+            return 2
+    journal = Journal(out)
+    done = journal.done()
+    jobs = [(mi, t, e) for t in tasks for e in range(a.first_episode, a.first_episode + a.episodes)
+            for mi, m in enumerate(methods) if (m.label, t, e) not in done]
+    meta = {"config": config, "environment": environment(),
+            "seeds": {t: [suite.seed(t, "eval", e) for e in range(a.first_episode, a.first_episode + a.episodes)]
+                      for t in tasks},
+            "models": {m.label: _model_record(a.suite, m) for m in methods}, "status": "running"}
+    meta_path.write_text(json.dumps(meta, indent=2, default=str))
+    print(f"{out}: {len(methods)} method(s) x {len(tasks)} task(s) x {a.episodes} episode(s); "
+          f"{len(done)} done, {len(jobs)} to run on {workers} worker(s)")
+    for m in methods:
+        print(f"  {m.label}: model {m.model} ({checkpoint_path(a.suite, m.model) if m.policy == 'token' else '-'})")
+    wcfg = {**config, "methods": methods, "out": str(out)}
+    status = "complete"
+    t0 = time.perf_counter()
+    try:
+        _execute(jobs, wcfg, workers, journal)
+    except KeyboardInterrupt:
+        status = "interrupted"
+        print("\ninterrupted: finished episodes are saved; run again with --resume to complete", file=sys.stderr)
+    finally:
+        journal.compact()
+        meta.update(status=status, wall_s=time.perf_counter() - t0, episodes_done=len(journal.episodes))
+        meta_path.write_text(json.dumps(meta, indent=2, default=str))
+    if status == "complete":
+        from .summary import write_summary
+        print(write_summary(out, meta, with_plots=not a.no_plots))
+    return 0 if status == "complete" else 130
+
+
+def _execute(jobs, wcfg, workers, journal) -> None:
+    bar = tqdm(total=len(jobs), desc="episodes", mininterval=1)
+    if workers == 1:
+        _init_worker(wcfg)
+        results = map(run_job, jobs)
+        for ep, decs in results:
+            journal.append(ep, decs)
+            bar.update()
+        bar.close()
+        return
+    ctx = mp.get_context("spawn")         # fresh interpreters: no forked torch thread pools or MuJoCo contexts
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(wcfg,), maxtasksperchild=None) as pool:
+        n = 0
+        for ep, decs in pool.imap_unordered(run_job, jobs, chunksize=1):
+            journal.append(ep, decs)
+            bar.update()
+            n += 1
+            if n % 50 == 0:
+                journal.compact()
+    bar.close()
+
+
+def _model_record(suite: str, m) -> dict:
+    if m.policy != "token":
+        return {"policy": m.policy}
+    path = checkpoint_path(suite, m.model)
+    rec = {"path": str(path), "decoder": m.decoder, "options": m.opts}
+    try:
+        cfg = json.loads((path / "config.json").read_text())
+        rec.update(model=cfg["model"], record={k: v for k, v in cfg["record"].items() if k != "history"})
+    except (OSError, KeyError, json.JSONDecodeError) as e:
+        rec["error"] = str(e)
+    return rec
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""Summary tables and plots of a run folder, with the metric definitions written under every table."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .env_info import footer
+
+DEFINITIONS = """Metric definitions:
+- policy latency: wall time of one whole act() call (observation encoding, prefill, decoding, detokenizing), after
+  explicit warm-up calls (3 per worker and method); no call is dropped.
+- tok/s = action tokens per chunk / policy latency: mean, median, min and max over all calls.
+- speedup = mean tok/s of the method / mean tok/s of ar on the teacher, same machine, same run.
+- Hz = actions per chunk / policy latency (mean over calls); loop Hz = environment steps / episode wall time.
+- iterations = forward passes after prefill per chunk (ar: n-1, the first token comes from the prefill logits;
+  Jacobi: including the confirming pass).
+- fixed = tokens per chunk that reach their final value while an earlier position is still wrong, and keep it.
+- success = episodes whose success check held, with a 95% Wilson interval; subgoals = sub-goals reached per episode.
+- agreement = share of tokens equal to greedy AR's on the same prefix (only with --check-ar)."""
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
+    d = decs.copy()
+    d["tok_s"] = d["tokens"] / d["latency_s"]
+    d["hz"] = d["actions"] / d["latency_s"]
+    rows = []
+    for label, e in eps.groupby("method", sort=False):
+        dd = d[d["method"] == label]
+        k, n = int(e["success"].sum()), len(e)
+        lo, hi = wilson(k, n)
+        tok = dd["tok_s"][dd["tokens"] > 0]
+        row = {"method": label, "decoder": e["decoder"].iloc[0], "sigma": e["sigma"].iloc[0],
+               "model": e["model"].iloc[0], "calls": len(dd),
+               "tok_s_mean": tok.mean(), "tok_s_median": tok.median(), "tok_s_min": tok.min(), "tok_s_max": tok.max(),
+               "hz": dd["hz"].mean(), "latency_ms_median": 1e3 * dd["latency_s"].median(),
+               "iterations": dd["iterations"].mean(), "fixed_tokens": dd["fixed_tokens"].mean(),
+               "success": k / n, "success_lo": lo, "success_hi": hi, "episodes": n,
+               "subgoals": e["subgoals"].mean(), "loop_hz": e["loop_hz"].mean(), "errors": int(e["error"].notna().sum())}
+        if "agreement_ar" in dd and dd["agreement_ar"].notna().any():
+            row["agreement_ar"] = dd["agreement_ar"].mean()
+            row["action_l1_ar"] = dd["action_l1_ar"].mean()
+        rows.append(row)
+    t = pd.DataFrame(rows)
+    base = t[(t["decoder"] == "ar") & (t["model"] == "teacher")]
+    t["speedup"] = t["tok_s_mean"] / (base["tok_s_mean"].iloc[0] if len(base) else np.nan)
+    return t
+
+
+def task_table(eps: pd.DataFrame) -> pd.DataFrame:
+    rows = []
+    for (label, task), e in eps.groupby(["method", "task"], sort=False):
+        k, n = int(e["success"].sum()), len(e)
+        lo, hi = wilson(k, n)
+        rows.append({"method": label, "task": task, "success": k / n, "success_lo": lo, "success_hi": hi,
+                     "episodes": n, "steps": e["steps"].mean(), "subgoals": e["subgoals"].mean()})
+    return pd.DataFrame(rows)
+
+
+def _fmt(v, spec=".1f"):
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def to_markdown(t: pd.DataFrame) -> str:
+    has_agree = "agreement_ar" in t
+    head = ["method", "model", "tok/s mean", "min", "max", "speedup", "Hz", "iterations", "fixed", "success [95% CI]",
+            "subgoals", "episodes"] + (["agreement ar"] if has_agree else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in t.itertuples():
+        cells = [r.method, r.model, _fmt(r.tok_s_mean), _fmt(r.tok_s_min), _fmt(r.tok_s_max), _fmt(r.speedup, ".2f") + "x",
+                 _fmt(r.hz), _fmt(r.iterations, ".2f"), _fmt(r.fixed_tokens, ".2f"),
+                 f"{100 * r.success:.1f} [{100 * r.success_lo:.1f}, {100 * r.success_hi:.1f}]", _fmt(r.subgoals, ".2f"),
+                 str(r.episodes)]
+        if has_agree:
+            cells.append(_fmt(getattr(r, "agreement_ar"), ".3f"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def task_markdown(tt: pd.DataFrame) -> str:
+    piv = tt.pivot(index="task", columns="method", values="success")
+    lo = tt.pivot(index="task", columns="method", values="success_lo")
+    hi = tt.pivot(index="task", columns="method", values="success_hi")
+    cols = list(dict.fromkeys(tt["method"]))
+    lines = ["| task | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for task in dict.fromkeys(tt["task"]):
+        lines.append(f"| {task} | " + " | ".join(
+            f"{100 * piv.loc[task, c]:.0f} [{100 * lo.loc[task, c]:.0f}, {100 * hi.loc[task, c]:.0f}]" for c in cols)
+            + " |")
+    return "\n".join(lines)
+
+
+def plots(out: Path, t: pd.DataFrame, decs: pd.DataFrame) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    files = []
+    jt = t[t["decoder"].isin(["jacobi", "early_exit", "consistency", "ceed"])].copy()
+    if len(jt):
+        jt["x"] = jt["sigma"].fillna(32).astype(float)      # Jacobi to convergence drawn at the right end
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+        for model, g in jt.groupby("model"):
+            g = g.sort_values("x")
+            ax[0].plot(g["x"], g["speedup"], "o-", label=model)
+            ax[1].errorbar(g["x"], 100 * g["success"], yerr=[100 * (g["success"] - g["success_lo"]),
+                                                             100 * (g["success_hi"] - g["success"])],
+                           fmt="o-", capsize=3, label=model)
+        for a_, yl in zip(ax, ("speedup vs AR (tok/s)", "success rate %")):
+            a_.set_xlabel("exit point sigma (32 = no exit: Jacobi to convergence)")
+            a_.set_ylabel(yl)
+            a_.legend()
+            a_.grid(alpha=0.3)
+        ax[0].axhline(1.0, color="grey", lw=0.8)
+        fig.tight_layout()
+        files.append(out / "speedup_success_vs_sigma.png")
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+    methods = [m for m in t["method"] if (decs["method"] == m).any() and decs.loc[decs["method"] == m, "tokens"].max() > 0]
+    if methods:
+        cols = min(4, len(methods))
+        rows = math.ceil(len(methods) / cols)
+        fig, axs = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+        top = int(decs["iterations"].max())
+        for ax, m in zip(axs.flat, methods):
+            ax.hist(decs.loc[decs["method"] == m, "iterations"], bins=np.arange(0.5, top + 1.5), color="tab:blue")
+            ax.set_title(m, fontsize=8)
+            ax.set_xlabel("forward passes per chunk", fontsize=8)
+        for ax in list(axs.flat)[len(methods):]:
+            ax.axis("off")
+        fig.tight_layout()
+        files.append(out / "iterations_hist.png")
+        fig.savefig(files[-1], dpi=110)
+        plt.close(fig)
+    return files
+
+
+def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = True) -> str:
+    out = Path(out)
+    meta = meta or json.loads((out / "meta.json").read_text())
+    eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+    t, tt = method_table(eps, decs), task_table(eps)
+    t.to_csv(out / "summary.csv", index=False)
+    tt.to_csv(out / "summary_tasks.csv", index=False)
+    c = meta["config"]
+    text = "\n\n".join([
+        f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)",
+        to_markdown(t), "Success per task, % [95% CI]:", task_markdown(tt), DEFINITIONS, footer(meta["environment"], c.get("threads_per_worker"))])
+    (out / "summary.md").write_text(text + "\n")
+    if with_plots:
+        plots(out, t, decs)
+    return text

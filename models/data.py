@@ -1,0 +1,53 @@
+"""From demonstrations (robomimic/LIBERO HDF5 layout) to training tensors: one sample per time step, holding the
+prefix inputs at that step and the next `chunk` actions (the last action repeated past the end of a demo)."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .tokenizers import ActionTokenizer, InstructionTokenizer
+
+PREFIX_KEYS = ("state", "proprio", "image")
+
+
+def chunk_actions(actions: np.ndarray, chunk: int) -> np.ndarray:
+    """(T, A) -> (T, chunk, A): the actions a_t .. a_{t+chunk-1}, padded with the last action."""
+    T = len(actions)
+    idx = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)
+    return actions[idx]
+
+
+def build_samples(demos: list[dict], chunk: int, instr_tok: InstructionTokenizer, obs_keys=("state", "proprio")):
+    """-> dict of numpy arrays: instruction (N, L), one array per obs key, actions (N, chunk, A), demo (N,), task."""
+    out = {k: [] for k in ("instruction", "actions", "demo", "task", *obs_keys)}
+    for i, d in enumerate(demos):
+        T = len(d["actions"])
+        out["instruction"].append(np.repeat(instr_tok.encode(d["instruction"])[None], T, 0))
+        out["actions"].append(chunk_actions(np.asarray(d["actions"], dtype=np.float32), chunk))
+        out["demo"].append(np.full(T, i))
+        out["task"] += [d["task"]] * T
+        for k in obs_keys:
+            if k not in d["obs"]:
+                raise KeyError(f"demo {d.get('name', i)} has no observation {k!r}; it has {sorted(d['obs'])}")
+            out[k].append(np.asarray(d["obs"][k]))
+    return {k: (np.array(v) if k == "task" else np.concatenate(v)) for k, v in out.items()}
+
+
+def to_prefix(batch: dict, device="cpu") -> dict[str, torch.Tensor]:
+    """Numpy arrays of one batch -> the model's prefix dict (only the keys it knows)."""
+    pre = {"instruction": torch.as_tensor(batch["instruction"], device=device)}
+    for k in PREFIX_KEYS:
+        if k in batch:
+            v = torch.as_tensor(np.asarray(batch[k]), device=device)
+            pre[k] = v if k == "image" else v.float()
+    return pre
+
+
+def action_tokens(tok: ActionTokenizer, actions: np.ndarray) -> torch.Tensor:
+    """(N, chunk, A) actions -> (N, chunk*A) tokens, step-major (all dims of step 0, then step 1, ...)."""
+    return torch.as_tensor(tok.encode(actions).reshape(len(actions), -1))
+
+
+def tokens_to_actions(tok: ActionTokenizer, tokens: torch.Tensor | np.ndarray, action_dim: int) -> np.ndarray:
+    t = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
+    return tok.decode(t.reshape(len(t), -1, action_dim))

@@ -1,0 +1,159 @@
+"""Behaviour cloning of the teacher with the AR loss:  python -m models.train --suite metaworld
+
+Deterministic for a seed and thread count. Writes the checkpoint (safetensors + config.json with tokenizer and
+normalisation statistics and the training record) and, every --save-every steps, a resumable training state.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from .checkpoint import save_checkpoint
+from .data import action_tokens, build_samples, to_prefix
+from .tokenizers import ActionTokenizer, InstructionTokenizer
+from .transformer import ModelConfig, TokenModel
+
+# Per-suite defaults: what the policy perceives and the model size (small enough to train on 2 CPU cores).
+SUITE_DEFAULTS = {
+    "metaworld": dict(obs_keys=("state", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=12,
+                      steps=6000, batch=128, lr=1e-3),
+    "libero_long": dict(obs_keys=("image", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=16,
+                        steps=6000, batch=64, lr=5e-4),
+}
+
+
+def git_rev() -> str:
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1):
+    a = samples["actions"]
+    cfg = ModelConfig(action_dim=a.shape[-1], chunk=chunk, d_model=d_model, n_layers=n_layers, n_heads=n_heads,
+                      instr_len=instr_len, dropout=dropout, suite=suite.name,
+                      state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
+                      proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
+                      image_size=samples["image"].shape[1] if "image" in obs_keys else 0)
+    model = TokenModel(cfg)
+    with torch.no_grad():  # observation normalisation is part of the model (saved with the weights)
+        for k in ("state", "proprio"):
+            if k in obs_keys:
+                x = torch.as_tensor(samples[k], dtype=torch.float64)
+                getattr(model, f"{k}_mean").copy_(x.mean(0))
+                getattr(model, f"{k}_std").copy_(x.std(0).clamp_min(1e-3))
+    return model
+
+
+def split_demos(n_demos: int, val_share: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.permutation(n_demos)[: max(1, int(round(val_share * n_demos)))] if val_share > 0 else np.array([], int)
+
+
+@torch.no_grad()
+def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512) -> dict:
+    model.eval()
+    loss = acc = 0.0
+    for s in range(0, len(idx), batch):
+        b = idx[s:s + batch]
+        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}), tokens[b])
+        loss += F.cross_entropy(logits.flatten(0, 1), tokens[b].flatten(), reduction="sum").item()
+        acc += (logits.argmax(-1) == tokens[b]).float().sum().item()
+    model.train()
+    n = len(idx) * tokens.shape[1]
+    return {"loss": loss / n, "token_acc": acc / n}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", required=True)
+    ap.add_argument("--data", help="demos HDF5 (default data/<suite>_demos.hdf5)")
+    ap.add_argument("--out", help="checkpoint folder (default models/checkpoints/<suite>/teacher)")
+    ap.add_argument("--steps", type=int)
+    ap.add_argument("--batch", type=int)
+    ap.add_argument("--lr", type=float)
+    ap.add_argument("--d-model", type=int)
+    ap.add_argument("--layers", type=int)
+    ap.add_argument("--heads", type=int)
+    ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio")
+    ap.add_argument("--val-share", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    ap.add_argument("--eval-every", type=int, default=500)
+    a = ap.parse_args(argv)
+
+    from suites import get_suite
+    from suites.collect import load_demos
+    suite = get_suite(a.suite)
+    if a.suite not in SUITE_DEFAULTS:
+        raise SystemExit(f"no training defaults for suite {a.suite!r}; valid: {', '.join(SUITE_DEFAULTS)}")
+    d = dict(SUITE_DEFAULTS[a.suite])
+    for k in ("steps", "batch", "lr"):
+        if getattr(a, k) is not None:
+            d[k] = getattr(a, k)
+    for k, ak in (("d_model", "d_model"), ("n_layers", "layers"), ("n_heads", "heads")):
+        if getattr(a, ak) is not None:
+            d[k] = getattr(a, ak)
+    if a.obs:
+        d["obs_keys"] = tuple(a.obs.split(","))
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    data_path = Path(a.data or f"data/{a.suite}_demos.hdf5")
+    out = Path(a.out or f"models/checkpoints/{a.suite}/teacher")
+    torch.manual_seed(a.seed)
+
+    demos = load_demos(data_path)
+    instr_tok = InstructionTokenizer(max_len=d["instr_len"])
+    data = build_samples(demos, d["chunk"], instr_tok, d["obs_keys"])
+    val_demos = split_demos(len(demos), a.val_share, a.seed)
+    is_val = np.isin(data["demo"], val_demos)
+    train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
+    action_tok = ActionTokenizer.fit(data["actions"][train_idx].reshape(-1, data["actions"].shape[-1]),
+                                     binary_dims=suite.binary_action_dims)
+    tokens = action_tokens(action_tok, data["actions"])
+    model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
+                       d["n_layers"], d["n_heads"], d["instr_len"])
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=d["lr"], weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"], pct_start=max(0.05, 2.0 / d["steps"]))
+    g = torch.Generator().manual_seed(a.seed)
+    print(f"{len(demos)} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
+          f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
+          f"torch threads {torch.get_num_threads()}")
+    t0, history = time.time(), []
+    bar = tqdm(range(d["steps"]), desc=f"train {a.suite}", mininterval=2)
+    for step in bar:
+        b = train_idx[torch.randint(len(train_idx), (d["batch"],), generator=g).numpy()]
+        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}),
+                                     tokens[b])
+        loss = F.cross_entropy(logits.flatten(0, 1), tokens[b].flatten())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        if (step + 1) % a.eval_every == 0 or step + 1 == d["steps"]:
+            ev = evaluate(model, data, tokens, val_idx) if len(val_idx) else {}
+            history.append({"step": step + 1, "train_loss": loss.item(), **{f"val_{k}": v for k, v in ev.items()},
+                            "wall_s": round(time.time() - t0, 1)})
+            tqdm.write(json.dumps(history[-1]))
+    record = {"kind": "teacher", "objective": "AR cross-entropy (behaviour cloning)", "data": str(data_path),
+              "n_demos": len(demos), "val_demos": val_demos.tolist(), "seed": a.seed, "git_rev": git_rev(),
+              "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
+              "hyper": {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}, "history": history}
+    save_checkpoint(out, model.eval(), action_tok, instr_tok, record)
+    print(f"saved {out} after {record['train_wall_s']} s")
+
+
+if __name__ == "__main__":
+    main()

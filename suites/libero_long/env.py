@@ -1,0 +1,223 @@
+"""Gymnasium wrapper: seeding, the observation dict of suites/base.py, goal predicates, on-demand rendering.
+
+Rendering on demand: the "image" entry of an observation is rendered only when somebody reads it. Observations are
+`LazyImageObs` dicts; obs["image"] (or iterating / copying the dict) renders the agent-view frame of the state the
+observation was taken in and caches it. Reading it after the env has stepped again raises, because the simulator
+no longer holds that state. `env.render_obs_image()` renders the current state explicitly, and
+`make_env(render_every_step=True)` renders eagerly on every reset/step (for measuring, or for code that pickles
+observations). The expert reads only "state" and "proprio", so expert rollouts never render.
+"""
+from __future__ import annotations
+
+import atexit
+import logging
+import weakref
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from .predicates import evaluate
+from .scene import LongHorizonScene
+from . import objects as O
+
+logging.getLogger("robosuite").setLevel(logging.ERROR)
+for _h in logging.getLogger("robosuite").handlers:
+    _h.setLevel(logging.ERROR)
+
+
+# EGL contexts freed after mujoco.egl's own atexit teardown raise noisy errors, so close the live renderers first:
+# the hook is registered after the first Renderer exists (atexit runs last-registered first).
+_LIVE_RENDERERS: "weakref.WeakSet" = weakref.WeakSet()
+
+
+def _close_renderers():
+    for r in list(_LIVE_RENDERERS):
+        try:
+            r.close()
+        except Exception:
+            pass
+
+
+# robosuite's agentview sees a 0.8 m table; this layout is 1.2 m wide, so aim a front camera over the workspace
+AGENTVIEW_POS, AGENTVIEW_LOOKAT, AGENTVIEW_FOVY = (0.42, 0.0, 1.40), (-0.1, 0.0, 0.82), 60.0
+
+
+def _aim_camera(m, cam, pos, lookat, fovy):
+    fwd = np.asarray(lookat, float) - np.asarray(pos, float)
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    rot = np.stack([right, up, -fwd], axis=1)          # camera looks along its -z, y up
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rot.flatten())
+    m.cam_pos[cam], m.cam_quat[cam], m.cam_fovy[cam] = pos, quat, fovy
+    m.cam_mode[cam] = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
+    m.cam_bodyid[cam] = 0
+
+
+class LazyImageObs(dict):
+    """dict whose "image" value is produced by a callback on first access (see module docstring)."""
+
+    def __init__(self, data, render, env, tick):
+        super().__init__(data)
+        self._render, self._env, self._tick = render, env, tick
+
+    def __missing__(self, key):
+        if key != "image" or self._render is None:
+            raise KeyError(key)
+        if self._env._tick != self._tick:
+            raise RuntimeError("obs['image'] read after the env stepped on; render it before the next step() "
+                               "or call env.render_obs_image() for the current state")
+        img = self._render()
+        self["image"] = img
+        return img
+
+    def _ensure(self):
+        if self._render is not None and not dict.__contains__(self, "image"):
+            self["image"]
+
+    def __contains__(self, key):
+        return key == "image" and self._render is not None or dict.__contains__(self, key)
+
+    def __iter__(self):
+        self._ensure()
+        return dict.__iter__(self)
+
+    def keys(self):
+        self._ensure()
+        return dict.keys(self)
+
+    def items(self):
+        self._ensure()
+        return dict.items(self)
+
+    def values(self):
+        self._ensure()
+        return dict.values(self)
+
+    def __len__(self):
+        return dict.__len__(self) + (0 if dict.__contains__(self, "image") or self._render is None else 1)
+
+
+class LiberoLongEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, spec, image_size: int = 64, camera: str = "agentview", render_every_step: bool = False,
+                 full_mesh: bool = False, use_image: bool = True, seed_fn=None):
+        self.spec_ = spec
+        self._seed_fn = seed_fn
+        self.max_steps = spec.max_steps
+        self.scene = LongHorizonScene(spec.items, horizon=spec.max_steps)
+        self.items = spec.items
+        self.goal = spec.goal
+        self.render_every_step = render_every_step
+        self.use_image = use_image
+        self.image_size = image_size
+        self.render_mode = "rgb_array"
+        self._m, self._d = self.scene.sim.model._model, self.scene.sim.data._data
+        self._paint_collision_geoms()
+        if camera == "agentview":
+            _aim_camera(self._m, self._m.camera(camera).id, AGENTVIEW_POS, AGENTVIEW_LOOKAT, AGENTVIEW_FOVY)
+        self._renderer = None
+        self._camera = camera
+        self._vopt = mujoco.MjvOption()
+        # group 0 = collision geometry (~8 ms/frame on this CPU); full_mesh adds robosuite's visual meshes (~90 ms)
+        self._vopt.geomgroup[:] = 0
+        self._vopt.geomgroup[0] = 1
+        if full_mesh:
+            self._vopt.geomgroup[1] = 1
+        self._tick = 0
+        self._t = 0
+        self._rng = np.random.default_rng()
+        n_state = 7 * len(self.items) + len(self.scene.art_qpos)
+        spaces = {"state": gym.spaces.Box(-np.inf, np.inf, (n_state,), np.float32),
+                  "proprio": gym.spaces.Box(-np.inf, np.inf, (9,), np.float32),
+                  "eef_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)}
+        if use_image:
+            spaces["image"] = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
+
+    def _paint_collision_geoms(self):
+        """Give each item's collision geoms its own colour (robosuite paints them all dark red)."""
+        m = self._m
+        table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_collision")
+        if table >= 0:
+            m.geom_rgba[table] = (0.78, 0.72, 0.62, 1)
+        for it in self.items:
+            color = O.COLORS[it.kind.split(":")[1]] if it.kind.startswith("cube:") else None
+            for g in self.scene._subtree_geoms[it.name]:
+                if m.geom_group[g] != 0:
+                    continue
+                if color is None:
+                    vis = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, (m.geom(g).name or "") + "_vis")
+                    c = m.geom_rgba[vis] if vis >= 0 else np.array(O.COLORS[O.XML_OBJECTS.get(it.kind, (0, "grey"))[1]])
+                else:
+                    c = color
+                m.geom_rgba[g] = c
+                m.geom_matid[g] = -1
+
+    # ---- gym API ------------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options=None):
+        if options and "init_state" in options:
+            if self._seed_fn is None:
+                raise ValueError("this env was built without a suite; pass seed= instead of options['init_state']")
+            seed = self._seed_fn(options.get("split", "eval"), int(options["init_state"]))
+        super().reset(seed=seed)
+        rng = np.random.default_rng(seed) if seed is not None else np.random.default_rng(self._rng.integers(2**63))
+        self.scene.placement_rng = rng
+        self._raw = self.scene.reset()
+        self._t = 0
+        self._tick += 1
+        n, ok = evaluate(self.goal, self.scene)
+        return self._obs(), {"success": ok, "subgoals": n}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self._raw, _, _, _ = self.scene.step(action)
+        self._t += 1
+        self._tick += 1
+        n, ok = evaluate(self.goal, self.scene)
+        info = {"success": ok, "subgoals": n, "predicates": {str(p): bool(p(self.scene)) for p in self.goal}}
+        return self._obs(), float(ok), ok, self._t >= self.max_steps, info
+
+    def render(self):
+        return self.render_obs_image()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.scene.close()
+
+    # ---- observations -------------------------------------------------------------------------------------------
+    def state_vector(self) -> np.ndarray:
+        """[pos(3), quat wxyz(4)] per item in task order, then each articulated fixture's joint (see meta)."""
+        d = self._d
+        parts = [np.concatenate([d.xpos[self.scene.body_ids[it.name]], d.xquat[self.scene.body_ids[it.name]]])
+                 for it in self.items]
+        parts.append(np.array([self.scene.joint(n) for n in self.scene.art_qpos]))
+        return np.concatenate(parts).astype(np.float32)
+
+    def _obs(self):
+        r = self._raw
+        eef = np.asarray(r["robot0_eef_pos"], dtype=np.float32)
+        data = {"state": self.state_vector(), "eef_pos": eef,
+                "proprio": np.concatenate([eef, r["robot0_eef_quat"], r["robot0_gripper_qpos"]]).astype(np.float32)}
+        if self.use_image and self.render_every_step:
+            data["image"] = self.render_obs_image()
+        lazy = self.use_image and not self.render_every_step
+        return LazyImageObs(data, self.render_obs_image if lazy else None, self, self._tick)
+
+    def render_obs_image(self) -> np.ndarray:
+        """Agent-view RGB uint8 (H, W, 3) of the current simulator state."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self._m, self.image_size, self.image_size)
+            if not _LIVE_RENDERERS:
+                atexit.unregister(_close_renderers)
+                atexit.register(_close_renderers)
+            _LIVE_RENDERERS.add(self._renderer)
+        self._renderer.update_scene(self._d, camera=self._camera, scene_option=self._vopt)
+        return self._renderer.render().copy()

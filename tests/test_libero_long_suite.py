@@ -1,0 +1,195 @@
+"""LIBERO-Long-like suite: contract, determinism, predicates, lazy images, one expert episode per task (~1.5 min)."""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")
+
+from suites.libero_long import make_suite
+from suites.libero_long import objects as O
+from suites.libero_long.predicates import Closed, In, On, Open, Stacked, evaluate
+
+SUITE = make_suite()
+NAMES = list(SUITE.tasks)
+_ENVS: dict = {}
+
+
+def env_for(name):
+    """One env per task for the whole module: creation costs ~2 s and reset is cheap (hard_reset=False)."""
+    if name not in _ENVS:
+        _ENVS[name] = SUITE.task(name).make_env()
+    return _ENVS[name]
+
+
+def teardown_module():
+    for env in _ENVS.values():
+        env.close()
+
+
+def test_suite_contract():
+    assert SUITE.name == "libero_long" and SUITE.action_dim == 7 and SUITE.binary_action_dims == (6,)
+    assert SUITE.has_image and SUITE.n_init_states == 50 and len(NAMES) == 10
+    for t in SUITE.tasks.values():
+        assert t.max_steps == 520 and t.n_subgoals == 2 == len(t.meta["predicates"])
+        assert len(t.meta["distractors"]) >= 2
+        assert not set(t.meta["distractors"]) & set(" ".join(t.meta["predicates"]).replace("(", " ").replace(",", " ").replace(")", " ").split())
+    kinds = " ".join(" ".join(t.meta["predicates"]) for t in SUITE.tasks.values())
+    for p in ("In(", "On(", "Stacked(", "Open(", "Closed("):
+        assert p in kinds
+
+
+def test_bad_names_and_indices():
+    with pytest.raises(KeyError, match="unknown task"):
+        SUITE.task("no_such_task")
+    with pytest.raises(ValueError, match="out of range"):
+        SUITE.seed(NAMES[0], "eval", 50)
+    with pytest.raises(ValueError, match="unknown split"):
+        SUITE.seed(NAMES[0], "train", 0)
+    env = env_for(NAMES[0])
+    with pytest.raises(ValueError, match="out of range"):
+        env.reset(options={"init_state": 50})
+    with pytest.raises(ValueError, match="out of range"):
+        env.reset(options={"init_state": -1})
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reset_is_deterministic(name):
+    env = env_for(name)
+    seed = SUITE.seed(name, "eval", 3)
+    o1, i1 = env.reset(seed=seed)
+    img1, s1, p1 = o1["image"], o1["state"].copy(), o1["proprio"].copy()
+    env.step(np.r_[np.ones(3), np.zeros(3), 1.0])           # disturb, then come back
+    o2, i2 = env.reset(seed=seed)
+    np.testing.assert_array_equal(s1, o2["state"])
+    np.testing.assert_array_equal(p1, o2["proprio"])
+    np.testing.assert_array_equal(img1, o2["image"])
+    o3, _ = env.reset(options={"init_state": 3})
+    np.testing.assert_array_equal(s1, o3["state"])
+    o4, _ = env.reset(seed=SUITE.seed(name, "eval", 4))
+    assert not np.allclose(s1, o4["state"])
+    assert i1["subgoals"] == 0 and not i1["success"]
+    assert img1.shape == (64, 64, 3) and img1.dtype == np.uint8
+    assert o1["state"].dtype == np.float32 and o1["proprio"].shape == (9,) and o1["eef_pos"].shape == (3,)
+
+
+def test_lazy_image():
+    env = env_for(NAMES[0])
+    obs, _ = env.reset(seed=1)
+    assert "image" in obs and not dict.__contains__(obs, "image")       # not rendered yet
+    assert obs["state"].shape[0] > 0 and not dict.__contains__(obs, "image")
+    copy = dict(obs)                                                     # copying renders it
+    assert copy["image"].shape == (64, 64, 3)
+    obs2, _, _, _, info = env.step(np.zeros(7))
+    assert {"success", "subgoals"} <= set(info)
+    env.step(np.zeros(7))
+    with pytest.raises(RuntimeError, match="stepped"):
+        obs2["image"]
+    assert env.render_obs_image().shape == (64, 64, 3)
+
+
+class FakeView:
+    """Hand-set scene for predicate tests: items with positions and AABBs, cavities, joints, gripper contacts."""
+
+    def __init__(self, pos, ext, interiors=(), joints=(), held=()):
+        self.pos, self.ext, self.interiors, self.joints, self.held = pos, ext, dict(interiors), dict(joints), set(held)
+
+    def body_pos(self, n):
+        return np.asarray(self.pos[n], float)
+
+    def extent(self, n):
+        lo, hi = self.ext[n]
+        return np.asarray(lo, float), np.asarray(hi, float)
+
+    def joint(self, n):
+        return self.joints[n]
+
+    def interior(self, n):
+        c, half = self.interiors[n]
+        return np.asarray(c, float), np.eye(3), np.asarray(half, float)
+
+    def touching_gripper(self, n):
+        return n in self.held
+
+
+CUBE = ((-0.02, -0.02, -0.02), (0.02, 0.02, 0.02))
+
+
+def test_predicates_on_hand_set_states():
+    v = FakeView(pos={"a": (0, 0, 0.02), "b": (0, 0, 0.061), "c": (0.3, 0, 0.02), "plate": (0.5, 0, 0.005),
+                      "d": (0.51, 0.01, 0.03)},
+                 ext={"a": CUBE, "b": CUBE, "c": CUBE, "d": CUBE, "plate": ((-0.07, -0.07, -0.005), (0.07, 0.07, 0.005))},
+                 interiors={"bin": ((0.3, 0, 0.04), (0.08, 0.08, 0.03))}, joints={"drawer": 0.12, "lid": 0.0})
+    assert Stacked("b", "a")(v) and not Stacked("a", "b")(v) and not Stacked("c", "a")(v)
+    assert In("c", "bin")(v) and not In("a", "bin")(v)
+    assert On("d", "plate")(v) and not On("a", "plate")(v)
+    assert Open("drawer")(v) and not Closed("drawer")(v) and Closed("lid")(v) and not Open("lid")(v)
+    assert evaluate((Stacked("b", "a"), In("a", "bin")), v) == (1, False)
+    assert evaluate((Stacked("b", "a"), In("c", "bin")), v) == (2, True)
+    v.held = {"b", "c", "d"}                                     # held objects are not placed yet
+    assert not Stacked("b", "a")(v) and not In("c", "bin")(v) and not On("d", "plate")(v)
+    v.held = set()
+    v.pos["b"] = (0.0, 0.0, 0.09)                                # hovering 3 cm above: not stacked
+    assert not Stacked("b", "a")(v)
+    v.pos["c"] = (0.3, 0.09, 0.02)                               # outside the cavity in y
+    assert not In("c", "bin")(v)
+
+
+def _set_free(env, name, pos):
+    a = env.scene.free_qpos[name]
+    env.scene.sim.data._data.qpos[a:a + 7] = np.r_[pos, 1, 0, 0, 0]
+
+
+def test_predicates_on_simulator_state():
+    import mujoco
+    name = "stack_red_on_green_and_bread_in_bin"
+    env = env_for(name)
+    env.reset(seed=SUITE.seed(name, "eval", 0))
+    sc, (m, d) = env.scene, (env._m, env._d)
+    g = sc.body_pos("green_cube")
+    _set_free(env, "red_cube", g + [0, 0, 2 * O.CUBE_HALF + 0.001])
+    _set_free(env, "bread", sc.body_pos("bin") + [0, 0, 0.0])
+    mujoco.mj_forward(m, d)
+    assert evaluate(env.goal, sc) == (2, True)
+    _set_free(env, "bread", sc.body_pos("bin") + [0.2, 0, 0.0])
+    mujoco.mj_forward(m, d)
+    assert evaluate(env.goal, sc) == (1, False)
+
+    name = "open_drawer_and_put_cube_in"
+    env = env_for(name)
+    env.reset(seed=SUITE.seed(name, "eval", 0))
+    sc, (m, d) = env.scene, (env._m, env._d)
+    assert not Open("cabinet")(sc) and Closed("cabinet")(sc)
+    d.qpos[sc.art_qpos["cabinet"]] = 0.13
+    mujoco.mj_forward(m, d)
+    assert Open("cabinet")(sc) and not Closed("cabinet")(sc)
+    c, R, half = sc.interior("cabinet")
+    _set_free(env, "yellow_cube", c + [-0.03, 0, 0.0])
+    mujoco.mj_forward(m, d)
+    assert In("yellow_cube", "cabinet")(sc) and not In("red_cube", "cabinet")(sc)
+
+
+def test_expert_geometry_matches_model():
+    env = env_for("can_and_milk_in_bin")
+    for it in env.items:
+        k = "cube" if it.kind.startswith("cube:") else it.kind
+        if k in O.KIND_EXTENT:
+            lo, hi = env.scene.extent(it.name)
+            assert abs(lo[2] - O.KIND_EXTENT[k][0]) < 2e-3 and abs(hi[2] - O.KIND_EXTENT[k][1]) < 2e-3, it.name
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_expert_solves_one_initial_state(name):
+    task, env = SUITE.task(name), env_for(name)
+    expert = task.make_expert()
+    obs, info = env.reset(options={"init_state": 0})
+    expert.reset()
+    for _ in range(task.max_steps):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert info["success"] and info["subgoals"] == task.n_subgoals, info
