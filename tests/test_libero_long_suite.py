@@ -84,6 +84,9 @@ def test_lazy_image():
     assert obs["state"].shape[0] > 0 and not dict.__contains__(obs, "image")
     copy = dict(obs)                                                     # copying renders it
     assert copy["image"].shape == (64, 64, 3)
+    import pickle
+    plain = pickle.loads(pickle.dumps(obs))                              # pickles as a plain dict
+    assert type(plain) is dict and set(plain) == {"state", "proprio", "eef_pos", "image"}
     obs2, _, _, _, info = env.step(np.zeros(7))
     assert {"success", "subgoals"} <= set(info)
     env.step(np.zeros(7))

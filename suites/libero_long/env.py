@@ -97,6 +97,11 @@ class LazyImageObs(dict):
         self._ensure()
         return dict.values(self)
 
+    def __reduce__(self):
+        # pickling / deepcopy yields a plain dict with the image rendered (the env itself is not picklable)
+        self._ensure()
+        return (dict, (dict(dict.items(self)),))
+
     def __len__(self):
         return dict.__len__(self) + (0 if dict.__contains__(self, "image") or self._render is None else 1)
 
@@ -179,8 +184,9 @@ class LiberoLongEnv(gym.Env):
         self._raw, _, _, _ = self.scene.step(action)
         self._t += 1
         self._tick += 1
-        n, ok = evaluate(self.goal, self.scene)
-        info = {"success": ok, "subgoals": n, "predicates": {str(p): bool(p(self.scene)) for p in self.goal}}
+        holds = {str(p): bool(p(self.scene)) for p in self.goal}
+        ok = all(holds.values())
+        info = {"success": ok, "subgoals": sum(holds.values()), "predicates": holds}
         return self._obs(), float(ok), ok, self._t >= self.max_steps, info
 
     def render(self):

@@ -21,7 +21,8 @@ GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0
 GRASP_DZ = {"milk": 0.02}
 # grasp yaws equivalent for the object (fingers close along the hand's y axis); the lemon is only graspable across
 YAW_SYMMETRY = {"cube": np.pi / 2, "milk": np.pi / 2, "can": np.pi / 2, "lemon": np.pi, "bread": np.pi / 2}
-HAND_HALF = (0.045, 0.12)     # Panda hand + open fingers footprint (x, y in the hand frame), with margin
+HAND_HALF = (0.045, 0.12)     # Panda hand footprint (x, y in the hand frame), from 0.026 m above the grip site up
+FINGER_HALF = (0.02, 0.06)    # open fingers' footprint, reaching 0.02 m below the grip site
 FIXTURE_RADIUS = {"bin": 0.09, "cabinet": 0.1, "box": 0.075}
 
 
@@ -89,10 +90,15 @@ class ScriptedExpert:
         a[6] = grip
         return a
 
-    def move(self, target_fn, grip, tol=0.01, max_steps=80, until=None):
+    def rot_error(self):
+        q = self.obs["proprio"][3:7]
+        return float(np.linalg.norm((Rotation.from_euler("z", self.yaw) * DOWN * Rotation.from_quat(q).inv()).as_rotvec()))
+
+    def move(self, target_fn, grip, tol=0.01, max_steps=80, until=None, rot_tol=None):
         for _ in range(max_steps):
             t = np.asarray(target_fn())
-            if np.linalg.norm(t - self.eef) < tol or (until is not None and until()):
+            reached = np.linalg.norm(t - self.eef) < tol and (rot_tol is None or self.rot_error() < rot_tol)
+            if reached or (until is not None and until()):
                 return
             yield self._action(t, grip)
 
@@ -122,8 +128,9 @@ class ScriptedExpert:
             yield from self.up(GRIP_OPEN)
         gz = self.grasp_offset(obj)
         self.yaw = self.grasp_yaw(obj, gz)
-        yield from self.move(lambda: self.pos(obj) + [0, 0, gz + 0.10], GRIP_OPEN, tol=0.015)
-        yield from self.move(lambda: self.pos(obj) + [0, 0, gz], GRIP_OPEN, tol=0.006, max_steps=40)
+        # turn the hand at carry height (clear of tall neighbours), then descend straight down
+        yield from self.move(lambda: np.r_[self.pos(obj)[:2], Z_CARRY - 0.04], GRIP_OPEN, tol=0.015, rot_tol=0.08)
+        yield from self.move(lambda: self.pos(obj) + [0, 0, gz], GRIP_OPEN, tol=0.006, max_steps=50)
         yield from self.wait(GRIP_CLOSE, 10)
         yield from self.up(GRIP_CLOSE)
         release = self.release_point(obj, dest, gz)
@@ -141,7 +148,7 @@ class ScriptedExpert:
         cands = [c for c in cands if abs(c) <= np.pi / 2 + 1e-6
                  and abs(_wrap(c - base, YAW_SYMMETRY[_base_kind(self.kind[obj])])) < 1e-6]
         p = self.pos(obj)
-        hand_bottom = p[2] + gz + 0.02
+        grip_z = p[2] + gz
 
         def clearance(yaw):
             c, s = np.cos(yaw), np.sin(yaw)
@@ -151,14 +158,15 @@ class ScriptedExpert:
                     continue
                 q = self.pos(other)
                 if kind in FIXTURE_RADIUS:
-                    r = FIXTURE_RADIUS[kind]
+                    r, top = FIXTURE_RADIUS[kind], np.inf
                 else:
                     lo, hi, r = O.KIND_EXTENT[_base_kind(kind)]
-                    if q[2] + hi < hand_bottom:
-                        continue
+                    top = q[2] + hi
                 d = q[:2] - p[:2]
-                local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-                worst = min(worst, max(abs(local[0]) - HAND_HALF[0], abs(local[1]) - HAND_HALF[1]) - r)
+                local = np.abs([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+                for half, bottom in ((HAND_HALF, grip_z + 0.026), (FINGER_HALF, grip_z - 0.02)):
+                    if top > bottom:
+                        worst = min(worst, max(local[0] - half[0], local[1] - half[1]) - r)
             return worst
 
         scores = [(min(clearance(c), 0.03), -abs(c), c) for c in cands]   # beyond 3 cm prefer the smallest turn

@@ -1,0 +1,152 @@
+"""The CLI end to end on Meta-World with a tiny checkpoint trained here (CI needs no dataset and no shipped model)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from bench import run as bench_run
+from bench.trace import entity_paths
+from models.checkpoint import save_checkpoint
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
+from models.transformer import ModelConfig, TokenModel
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    """Random weights are enough to exercise the runner; the checkpoint is built, not downloaded or trained."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(action_dim=4, chunk=4, d_model=32, n_layers=2, n_heads=2, instr_len=12, state_dim=39,
+                      proprio_dim=4, suite="metaworld")
+    model = TokenModel(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.3)
+    tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
+    return save_checkpoint(tmp_path_factory.mktemp("ck") / "tiny", model.eval(), tok, InstructionTokenizer(max_len=12))
+
+
+def run(args, **kw):
+    return bench_run.main(["--suite", "metaworld", "--workers", "1", "--no-plots", *args], **kw)
+
+
+def test_cli_two_tasks_two_episodes_with_trace_and_check_ar(tiny_ckpt, tmp_path):
+    out = tmp_path / "run"
+    rc = run(["--decoder", "jacobi", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "2",
+              "--out", str(out), "--trace", "--check-ar"])
+    assert rc == 0
+    eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+    assert sorted(zip(eps.task, eps.episode)) == [("push", 0), ("push", 1), ("reach", 0), ("reach", 1)]
+    for col in ("suite", "task", "episode", "seed", "decoder", "sigma", "model", "success", "subgoals", "steps",
+                "wall_s", "error"):
+        assert col in eps
+    for col in ("task", "episode", "step", "latency_s", "prefill_s", "tokens", "iterations", "fixed_tokens",
+                "fast_forward", "agreement_ar", "action_l1_ar"):
+        assert col in decs
+    assert (decs["agreement_ar"] == 1.0).all()          # Jacobi reproduces AR on every prefix of the run
+    assert (decs["action_l1_ar"] == 0.0).all()
+    assert (decs["iterations"] <= 16).all() and (decs["tokens"] == 16).all()
+    calls = decs.groupby(["task", "episode"]).size()
+    steps = eps.set_index(["task", "episode"])["steps"].loc[calls.index]
+    assert ((steps <= 4 * calls) & (steps > 4 * (calls - 1))).all()   # one call per 4-action chunk
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["status"] == "complete" and meta["environment"]["git_revision"]
+    assert "Metric definitions" in (out / "summary.md").read_text()
+    assert len(pd.read_csv(out / "summary.csv")) == 1
+    rrd = sorted((out / "traces").rglob("*.rrd"))
+    assert len(rrd) == 4
+    paths = entity_paths(rrd[0])
+    for p in ("/instruction", "/action", "/world/eef", "/world/eef_path", "/decode/iterations",
+              "/decode/latency_ms", "/decode/fixed_tokens", "/decode/jacobi_trajectory"):
+        assert p in paths, (p, paths)
+
+
+def test_same_episodes_for_every_method(tiny_ckpt, tmp_path):
+    for dec, workers in (("ar", "1"), ("jacobi", "2")):           # also exercises the process pool
+        assert bench_run.main(["--suite", "metaworld", "--no-plots", "--decoder", dec, "--model", str(tiny_ckpt),
+                               "--tasks", "reach", "--episodes", "2", "--workers", workers,
+                               "--out", str(tmp_path / dec)]) == 0
+    a, j = (pd.read_parquet(tmp_path / d / "episodes.parquet").sort_values("episode") for d in ("ar", "jacobi"))
+    assert a["seed"].tolist() == j["seed"].tolist()
+    assert a["steps"].tolist() == j["steps"].tolist()    # Jacobi == AR, so the very same rollouts
+
+
+def test_resume_after_interrupt_gives_same_episode_set(tiny_ckpt, tmp_path):
+    out = tmp_path / "resumed"
+    args = [sys.executable, "-m", "bench.run", "--suite", "metaworld", "--decoder", "ar", "--model", str(tiny_ckpt),
+            "--tasks", "reach,push", "--episodes", "3", "--workers", "1", "--no-plots", "--out", str(out)]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    journal = out / "episodes.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 2):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    partial = pd.read_parquet(out / "episodes.parquet")      # a valid partial run
+    assert 2 <= len(partial) < 6
+    assert json.loads((out / "meta.json").read_text())["status"] == "interrupted"
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
+                "--out", str(out)]) == 2                       # refuses to overwrite without --resume
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
+                "--out", str(out), "--resume"]) == 0
+    full = pd.read_parquet(out / "episodes.parquet")
+    ref = tmp_path / "straight"
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
+                "--out", str(ref)]) == 0
+    straight = pd.read_parquet(ref / "episodes.parquet")
+    key = ["task", "episode", "seed", "steps", "success"]
+    assert full[key].sort_values(key).values.tolist() == straight[key].sort_values(key).values.tolist()
+    decs = pd.read_parquet(out / "decodes.parquet")
+    assert not decs.duplicated(["task", "episode", "step"]).any()
+    assert len(decs) == len(pd.read_parquet(ref / "decodes.parquet"))
+
+
+def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeypatch):
+    from bench import policy as policy_mod
+    real_act = policy_mod.TokenPolicy.act
+    calls = {"n": 0}
+
+    def flaky(self, obs):
+        calls["n"] += 1
+        if calls["n"] == 5:                 # after the 3 warm-up calls: the first episode fails
+            raise RuntimeError("simulated policy crash")
+        return real_act(self, obs)
+
+    monkeypatch.setattr(policy_mod.TokenPolicy, "act", flaky)
+    out = tmp_path / "flaky"
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach", "--episodes", "2",
+                "--out", str(out)]) == 0
+    eps = pd.read_parquet(out / "episodes.parquet")
+    assert len(eps) == 2
+    bad = eps[eps["error"].notna()]
+    assert len(bad) == 1 and "simulated policy crash" in bad["error"].iloc[0] and not bad["success"].iloc[0]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--suite", "atari"], "unknown suite 'atari'; valid: metaworld"),
+    (["--tasks", "fly"], "unknown task 'fly' in suite 'metaworld'; valid: reach"),
+    (["--decoder", "beam"], "unknown decoder 'beam'; valid: ar, ceed, consistency"),
+    (["--decoder", "early_exit", "--sigma", "0", "--model", "teacher"], "positive integer"),
+    (["--decoder", "ar", "--sigma", "8"], "no option(s) ['sigma']"),
+])
+def test_clear_errors(args, needle, capsys):
+    rc = bench_run.main(["--workers", "1", *args])
+    assert rc == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_list_names_suites_tasks_and_decoders(capsys):
+    assert bench_run.main(["--list"]) == 0
+    text = capsys.readouterr().out
+    for s in ("metaworld", "pick-place", "jacobi", "early_exit", "sigma", "fastv", "ratio", "consistency"):
+        assert s in text
