@@ -31,5 +31,14 @@ bench: setup
 bench-decoders: setup
 	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out results/micro
 
+# Speed-ratio gate: wall-clock speedups vs AR, side by side in one process, against results/regress/baseline.json
+bench-regress: setup
+	$(BIN)/python -m bench.regress check --tolerance 0.15
+
+# Regenerate the baseline (deterministic counts + one side-by-side wall-clock run); review it with `git diff`
+baseline: setup
+	$(BIN)/python -m bench.regress baseline
+	git --no-pager diff --stat -- results/regress/baseline.json || true
+
 clean:
 	rm -rf runs .pytest_cache

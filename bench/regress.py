@@ -1,0 +1,217 @@
+"""Speed-regression baselines on recorded prefixes:  python -m bench.regress {record,baseline,check}
+
+- `record`: run the teacher (AR) on evaluation episodes and store the observations it decoded on (the prefixes) in
+  results/regress/<suite>_prefixes.npz, so every later measurement uses the same, committed inputs.
+- `baseline` (`make baseline`): recompute, per suite and method, the deterministic decode figures on those prefixes
+  (mean and max iterations, mean fixed tokens, agreement with AR, and the iteration speedup = AR's forward passes
+  (n-1) / the method's) and one side-by-side wall-clock speedup vs AR; write results/regress/baseline.json.
+- `check` (`make bench-regress`): measure the wall-clock ratios again, side by side in one process, and fail when
+  one falls more than --tolerance below the baseline.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics as st
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from decoders import get_decoder
+
+from .env_info import environment
+from .metrics import agreement, decode_metrics
+from .methods import checkpoint_path, has_student
+
+ROOT = Path(__file__).resolve().parent.parent
+REGRESS = ROOT / "results" / "regress"
+BASELINE = REGRESS / "baseline.json"
+# (label, decoder, options, model): the methods every baseline holds
+METHODS = [("ar", "ar", {}, "teacher"), ("jacobi", "jacobi", {}, "teacher")] + \
+    [(f"early_exit(sigma={s})", "early_exit", {"sigma": s}, "teacher") for s in (4, 8, 12, 16)] + \
+    [("fastv(k=2,ratio=0.5)", "fastv", {"k": 2, "ratio": 0.5}, "teacher")]
+STUDENT_METHODS = [("consistency", "jacobi", {}, "student"), ("ceed(sigma=16)", "early_exit", {"sigma": 16}, "student"),
+                   ("ceed(sigma=8)", "early_exit", {"sigma": 8}, "student")]
+BATCH = 16
+
+
+def prefixes_path(suite: str) -> Path:
+    return REGRESS / f"{suite}_prefixes.npz"
+
+
+def load_prefixes(suite: str, itok_len: int | None = None) -> dict[str, np.ndarray]:
+    p = prefixes_path(suite)
+    if not p.is_file():
+        raise FileNotFoundError(f"no recorded prefixes {p}; run `python -m bench.regress record --suite {suite}`")
+    return dict(np.load(p, allow_pickle=False))
+
+
+def record_prefixes(suite_name: str, episodes: int, every: int) -> Path:
+    """Observations of AR-teacher rollouts on evaluation episodes (every k-th policy call)."""
+    from suites import get_suite
+
+    from .policy import TokenPolicy
+    from models.checkpoint import load_checkpoint
+    suite = get_suite(suite_name)
+    model, atok, itok, _ = load_checkpoint(checkpoint_path(suite_name, "teacher"), suite=suite_name)
+    pol = TokenPolicy(model, atok, itok, "ar")
+    rows: dict[str, list] = {"instruction": []}
+    keys = pol.keys
+    for k in keys:
+        rows[k] = []
+    for task in suite.tasks.values():
+        env = task.make_env()
+        for e in range(episodes):
+            obs, _ = env.reset(seed=suite.seed(task.name, "eval", e))
+            pol.reset(task)
+            for step in range(0, task.max_steps, model.cfg.chunk):
+                if (step // model.cfg.chunk) % every == 0:
+                    rows["instruction"].append(itok.encode(task.instruction))
+                    for k in keys:
+                        rows[k].append(np.asarray(obs[k]))
+                info = {}
+                for a in pol.act(obs):
+                    obs, _, term, trunc, info = env.step(a)
+                    if info.get("success") or term or trunc:
+                        break
+                if info.get("success") or term or trunc:
+                    break
+        env.close()
+    REGRESS.mkdir(parents=True, exist_ok=True)
+    out = prefixes_path(suite_name)
+    np.savez_compressed(out, **{k: np.stack(v) for k, v in rows.items()})
+    return out
+
+
+def _batches(pre: dict[str, np.ndarray]):
+    n = len(pre["instruction"])
+    for s in range(0, n, BATCH):
+        yield {k: torch.as_tensor(v[s:s + BATCH]) if k in ("instruction", "image")
+               else torch.as_tensor(v[s:s + BATCH]).float() for k, v in pre.items()}
+
+
+def methods_for(suite: str):
+    return METHODS + (STUDENT_METHODS if has_student(suite) else [])
+
+
+def deterministic_figures(suite: str) -> dict[str, dict]:
+    """Per method: mean/max iterations, mean fixed tokens, agreement with AR, iteration speedup (n-1)/iterations."""
+    from models.checkpoint import load_checkpoint
+    pre = load_prefixes(suite)
+    models = {}
+    out, ar_tokens = {}, None
+    for label, dec, opts, model in methods_for(suite):
+        if model not in models:
+            models[model] = load_checkpoint(checkpoint_path(suite, model), suite=suite)[0]
+        m = models[model]
+        its, fixed, toks = [], [], []
+        for b, batch in enumerate(_batches(pre)):
+            o = dict(opts, **({"seed": b} if get_decoder(dec).iterative else {}))
+            res, _, _ = get_decoder(dec).run(m, batch, **o)
+            mt = decode_metrics(res)
+            its.append(mt["iterations"])
+            fixed.append(mt["fixed_tokens"])
+            toks.append(res.tokens)
+        its, fixed, toks = np.concatenate(its), np.concatenate(fixed), torch.cat(toks)
+        if label == "ar":
+            ar_tokens = toks
+        n = m.tokens_per_chunk
+        out[label] = {"model": model, "n": n, "iterations_mean": float(its.mean()), "iterations_max": int(its.max()),
+                      "fixed_tokens_mean": float(fixed.mean()),
+                      "agreement_ar": float(agreement(toks, ar_tokens).mean()),
+                      "iteration_speedup": float((n - 1) / its.mean())}
+    return out
+
+
+def wall_speedups(suite: str, repeats: int = 3) -> dict[str, float]:
+    """Median-latency speedup vs AR at batch 1 over the recorded prefixes, all methods in one process, interleaved
+    call by call so that machine load affects every method alike."""
+    from models.checkpoint import load_checkpoint
+    torch.set_num_threads(1)
+    pre = load_prefixes(suite)
+    n_pre = min(len(pre["instruction"]), 48)
+    singles = [{k: (torch.as_tensor(v[i:i + 1]) if k in ("instruction", "image") else
+                    torch.as_tensor(v[i:i + 1]).float()) for k, v in pre.items()} for i in range(n_pre)]
+    models = {mdl: load_checkpoint(checkpoint_path(suite, mdl), suite=suite)[0]
+              for mdl in {m[3] for m in methods_for(suite)}}
+    lat: dict[str, list[float]] = {m[0]: [] for m in methods_for(suite)}
+    for r in range(repeats + 1):                       # the first round is the warm-up
+        for i, p in enumerate(singles):
+            for label, dec, opts, model in methods_for(suite):
+                o = dict(opts, **({"seed": i} if get_decoder(dec).iterative else {}))
+                t = time.perf_counter()
+                get_decoder(dec).run(models[model], p, **o)
+                if r:
+                    lat[label].append(time.perf_counter() - t)
+    ar = st.median(lat["ar"])
+    return {label: ar / st.median(v) for label, v in lat.items()}
+
+
+def make_baseline(suites: list[str]) -> dict:
+    base = {"environment": environment(), "batch": BATCH, "suites": {}}
+    for s in suites:
+        figs = deterministic_figures(s)
+        for label, sp in wall_speedups(s).items():
+            figs[label]["wall_speedup"] = sp
+        base["suites"][s] = figs
+    REGRESS.mkdir(parents=True, exist_ok=True)
+    BASELINE.write_text(json.dumps(base, indent=2) + "\n")
+    return base
+
+
+def baseline_table(base: dict) -> str:
+    lines = ["| suite | method | model | iterations mean | max | fixed tokens | agreement ar | iteration speedup | "
+             "wall speedup |", "|---|---|---|---|---|---|---|---|---|"]
+    for s, figs in base["suites"].items():
+        for label, f in figs.items():
+            lines.append(f"| {s} | {label} | {f['model']} | {f['iterations_mean']:.2f} | {f['iterations_max']} | "
+                         f"{f['fixed_tokens_mean']:.2f} | {f['agreement_ar']:.3f} | {f['iteration_speedup']:.2f}x | "
+                         f"{f.get('wall_speedup', float('nan')):.2f}x |")
+    return "\n".join(lines)
+
+
+def check_wall(suites: list[str], tolerance: float) -> int:
+    base = json.loads(BASELINE.read_text())
+    bad = []
+    for s in suites:
+        now = wall_speedups(s)
+        for label, sp in now.items():
+            ref = base["suites"][s][label]["wall_speedup"]
+            ok = sp >= ref * (1 - tolerance)
+            print(f"{s:12s} {label:22s} baseline {ref:5.2f}x  now {sp:5.2f}x  {'ok' if ok else 'REGRESSED'}")
+            if not ok:
+                bad.append(f"{s}/{label}: {sp:.2f}x < {ref:.2f}x - {100 * tolerance:.0f}%")
+    if bad:
+        print("wall-clock speed regression:\n  " + "\n  ".join(bad), file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("command", choices=("record", "baseline", "check"))
+    ap.add_argument("--suite", action="append", help="suite(s); default: every suite with a shipped teacher")
+    ap.add_argument("--episodes", type=int, default=2, help="record: evaluation episodes per task")
+    ap.add_argument("--every", type=int, default=5, help="record: keep every k-th policy call")
+    ap.add_argument("--tolerance", type=float, default=0.15)
+    a = ap.parse_args(argv)
+    from suites import SUITES
+    suites = a.suite or [s for s in SUITES if (checkpoint_path(s, "teacher") / "config.json").is_file()
+                         and prefixes_path(s).is_file() or a.command == "record"
+                         and (checkpoint_path(s, "teacher") / "config.json").is_file()]
+    if a.command == "record":
+        for s in suites:
+            print(f"recorded {record_prefixes(s, a.episodes, a.every)}")
+        return 0
+    if a.command == "baseline":
+        base = make_baseline(suites)
+        print(baseline_table(base))
+        return 0
+    return check_wall(suites, a.tolerance)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

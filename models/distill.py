@@ -1,0 +1,232 @@
+"""Consistency distillation (CEED-VLA Section 4.2):  python -m models.distill --suite metaworld
+
+Stage 1, `trajectories`: run the teacher's Jacobi decoding (random initial guesses) on the training observations
+and store every intermediate state with its fixed point (the seed's Appendix B), plus the L1 distance between the
+teacher's action and the demonstration's. Stage 2, `train`: initialise the student from the teacher and minimise
+L_C + w * L_AR, where
+  L_C  = sum over positions of KL( Q_stopgrad(. | Y*_<i, x) || Q(. | Y_<i, x) ) for a random state Y of a
+         trajectory with fixed point Y* (Eq. 5; positions before the first disagreement have identical inputs on
+         both sides, so their KL is exactly zero, as CLLM's mask makes it);
+  L_AR = cross-entropy on mixed labels: the teacher's fixed point, replaced by the demonstration's tokens where the
+         teacher's action is farther than delta_max (L1) from the demonstration (Eq. 6 with mixed labels).
+Both stages resume: stage 1 appends shards to its HDF5 file, stage 2 reads a finished file only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .data import action_tokens, build_samples, to_prefix, tokens_to_actions
+from .train import evaluate, git_rev, split_demos
+
+LABELS = ("mixed", "teacher", "gt")
+
+
+class TrajectoryFileError(ValueError):
+    pass
+
+
+def _prefix_batch(data: dict, idx) -> dict:
+    return to_prefix({k: data[k][idx] for k in data if k not in ("task", "demo", "actions")})
+
+
+def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx: np.ndarray, path: Path,
+                         batch: int = 256, seed: int = 0) -> Path:
+    """Append Jacobi trajectories of `idx` samples to `path` (HDF5), shard by shard; skips shards already there."""
+    from decoders.jacobi import decode_jacobi
+    n = teacher.tokens_per_chunk
+    R = n + 2                                             # rows: initial guess + at most n+1 passes
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "a") as f:
+        if "sample" not in f:
+            f.attrs.update(n=n, complete=False, teacher_rev=git_rev())
+            f.create_dataset("planned", data=idx)
+            for name, shape, dt in (("sample", (), "i8"), ("passes", (), "i4"), ("trajectory", (R, n), "i2"),
+                                    ("fixed_point", (n,), "i2"), ("gt", (n,), "i2"), ("teacher_l1", (), "f4")):
+                f.create_dataset(name, (0, *shape), maxshape=(None, *shape), dtype=dt, chunks=True)
+        elif not np.array_equal(f["planned"][:], idx):
+            raise TrajectoryFileError(f"{path} was started on other samples; delete it or pass another --traj")
+        done = f["sample"].shape[0]
+        bar = tqdm(total=len(idx), initial=done, desc="jacobi trajectories", mininterval=2)
+        for s in range(done, len(idx), batch):
+            b = idx[s:s + batch]
+            pre = _prefix_batch(data, b)
+            res = decode_jacobi(teacher, teacher.prefill(pre), n, init="random", seed=seed + s)
+            traj = res.trajectory.numpy()
+            traj = np.concatenate([traj, np.repeat(traj[:, -1:], R - traj.shape[1], 1)], 1)
+            teacher_act = tokens_to_actions(atok, res.tokens, teacher.cfg.action_dim)
+            l1 = np.abs(teacher_act - data["actions"][b]).reshape(len(b), -1).mean(1)
+            rows = {"sample": b, "passes": res.forward_passes.numpy(), "trajectory": traj,
+                    "fixed_point": res.tokens.numpy(), "gt": gt_tokens[b].numpy(), "teacher_l1": l1}
+            for k, v in rows.items():
+                ds = f[k]
+                ds.resize(ds.shape[0] + len(b), 0)
+                ds[-len(b):] = v
+            f.flush()
+            bar.update(len(b))
+        bar.close()
+        f.attrs["complete"] = True
+    return path
+
+
+def load_trajectories(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise TrajectoryFileError(f"trajectory file missing: {path}; run `python -m models.distill --stage "
+                                  "trajectories` first (it resumes where it stopped)")
+    try:
+        with h5py.File(path, "r") as f:
+            if not f.attrs.get("complete", False):
+                raise TrajectoryFileError(f"{path} is incomplete ({f['sample'].shape[0]} of {len(f['planned'])} "
+                                          "samples); rerun the trajectories stage to finish it")
+            return {k: f[k][:] for k in ("sample", "passes", "trajectory", "fixed_point", "gt", "teacher_l1")}
+    except (OSError, KeyError) as e:
+        raise TrajectoryFileError(f"{path}: corrupt trajectory file ({type(e).__name__}: {e}); delete it and rerun "
+                                  "the trajectories stage") from e
+
+
+def mixed_labels(fixed_point, gt, teacher_l1, delta_max: float, labels: str = "mixed"):
+    """AR labels per sample: the teacher's fixed point, or the demonstration where teacher L1 > delta_max."""
+    if labels not in LABELS:
+        raise ValueError(f"unknown labels {labels!r}; valid: {', '.join(LABELS)}")
+    if labels == "teacher":
+        return fixed_point.copy()
+    if labels == "gt":
+        return gt.copy()
+    return np.where((teacher_l1 > delta_max)[:, None], gt, fixed_point)
+
+
+def consistency_loss(student, prefix: dict, y_state: torch.Tensor, y_star: torch.Tensor) -> torch.Tensor:
+    """Eq. 5: sum over positions of KL(Q_sg(.|Y*_<i, x) || Q(.|Y_<i, x)), averaged over the batch."""
+    with torch.no_grad():
+        target = F.log_softmax(student.forward_train(prefix, y_star), -1)
+    logq = F.log_softmax(student.forward_train(prefix, y_star, action_inputs=y_state), -1)
+    return F.kl_div(logq, target, log_target=True, reduction="none").sum(-1).sum(-1).mean()
+
+
+def ar_loss(student, prefix: dict, labels: torch.Tensor) -> torch.Tensor:
+    """Eq. 6 with the labels given: teacher-forced cross-entropy summed over positions, averaged over the batch."""
+    logits = student.forward_train(prefix, labels)
+    return F.cross_entropy(logits.flatten(0, 1), labels.flatten(), reduction="sum") / len(labels)
+
+
+@torch.no_grad()
+def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, seed: int = 0) -> float:
+    from decoders.jacobi import decode_jacobi
+    model.eval()
+    passes = []
+    for s in range(0, len(idx), batch):
+        pre = _prefix_batch(data, idx[s:s + batch])
+        passes.append(decode_jacobi(model, model.prefill(pre), model.tokens_per_chunk, seed=seed + s)
+                      .forward_passes.float())
+    return float(torch.cat(passes).mean())
+
+
+def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
+                  batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
+                  record_extra: dict) -> dict:
+    student, atok, itok, tcfg = load_checkpoint(teacher_path)
+    teacher_passes = mean_jacobi_passes(student, data, val_idx)
+    delta_max = float(np.quantile(traj["teacher_l1"], delta_q))
+    lab = torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"], delta_max, labels)).long()
+    y_star, traj_t = torch.as_tensor(traj["fixed_point"]).long(), torch.as_tensor(traj["trajectory"]).long()
+    passes = torch.as_tensor(traj["passes"]).long()
+    for blk in student.blocks:     # no dropout: L_C's stop-gradient target and its prediction see the same network
+        blk.dropout = 0.0
+    student.train()
+    opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=max(0.05, 2 / steps))
+    g = torch.Generator().manual_seed(seed)
+    t0, history = time.time(), []
+    bar = tqdm(range(steps), desc="distill", mininterval=2)
+    for step in bar:
+        b = torch.randint(len(lab), (batch,), generator=g)
+        pre = _prefix_batch(data, traj["sample"][b.numpy()])
+        loss_ar = ar_loss(student, pre, lab[b])
+        loss_c = torch.zeros(())
+        if consistency:
+            j = (torch.rand(batch, generator=g) * (passes[b] + 1).float()).long()     # a random row 0..passes
+            loss_c = consistency_loss(student, pre, traj_t[b, j], y_star[b])
+        loss = loss_c + w * loss_ar
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        bar.set_postfix(l_c=f"{loss_c.item():.3f}", l_ar=f"{loss_ar.item():.3f}")
+        if (step + 1) % 250 == 0 or step + 1 == steps:
+            history.append({"step": step + 1, "l_c": loss_c.item(), "l_ar": loss_ar.item(),
+                            "wall_s": round(time.time() - t0, 1)})
+            tqdm.write(json.dumps(history[-1]))
+    student.eval()
+    gt_val = action_tokens(atok, data["actions"])
+    ev = evaluate(student, data, gt_val, val_idx)
+    student_passes = mean_jacobi_passes(student, data, val_idx)
+    record = {"kind": "student", "objective": "L_C + w L_AR (consistency distillation, mixed labels)",
+              "teacher": str(teacher_path), "labels": labels, "w": w, "consistency": consistency,
+              "delta_max": delta_max, "delta_quantile": delta_q,
+              "gt_label_share": float((traj["teacher_l1"] > delta_max).mean()) if labels == "mixed" else None,
+              "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_rev(),
+              "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
+              "val_jacobi_passes": {"teacher": teacher_passes, "student": student_passes},
+              "val_gt": ev, "history": history, **record_extra}
+    save_checkpoint(out, student, atok, itok, record)
+    return record
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", required=True)
+    ap.add_argument("--stage", choices=("all", "trajectories", "train"), default="all")
+    ap.add_argument("--teacher", help="default models/checkpoints/<suite>/teacher")
+    ap.add_argument("--data", help="demos HDF5 (default data/<suite>_demos.hdf5)")
+    ap.add_argument("--traj", help="trajectory file (default runs/distill/<suite>/trajectories.h5)")
+    ap.add_argument("--out", help="default models/checkpoints/<suite>/student")
+    ap.add_argument("--every", type=int, default=2, help="use every k-th training step as an observation")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch", type=int, default=128)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--w", type=float, default=1.0, help="weight of L_AR")
+    ap.add_argument("--labels", choices=LABELS, default="mixed")
+    ap.add_argument("--no-consistency", action="store_true", help="ablation: L_AR only")
+    ap.add_argument("--delta-quantile", type=float, default=0.9,
+                    help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=0)
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    from suites.collect import load_demos
+    teacher_path = Path(a.teacher or f"models/checkpoints/{a.suite}/teacher")
+    teacher, atok, itok, tcfg = load_checkpoint(teacher_path, suite=a.suite)
+    demos = load_demos(Path(a.data or f"data/{a.suite}_demos.hdf5"))
+    obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])
+    data = build_samples(demos, teacher.cfg.chunk, itok, obs_keys)
+    val_demos = np.array(tcfg["record"].get("val_demos", []), dtype=int)
+    is_val = np.isin(data["demo"], val_demos)
+    train_idx = np.nonzero(~is_val)[0][:: a.every]
+    val_idx = np.nonzero(is_val)[0][::4]
+    gt = action_tokens(atok, data["actions"])
+    traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
+    if a.stage in ("all", "trajectories"):
+        collect_trajectories(teacher, atok, data, gt, train_idx, traj_path, seed=a.seed)
+    if a.stage in ("all", "train"):
+        traj = load_trajectories(traj_path)
+        rec = train_student(teacher_path, Path(a.out or f"models/checkpoints/{a.suite}/student"), data, traj,
+                            val_idx, a.steps, a.batch, a.lr, a.w, a.labels, not a.no_consistency,
+                            a.delta_quantile, a.seed, {"trajectories": str(traj_path), "n_samples": len(traj["sample"]),
+                                                       "teacher_mean_passes_train": float(traj["passes"].mean())})
+        print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

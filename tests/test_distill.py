@@ -1,0 +1,93 @@
+"""Consistency distillation: L_C, mixed labels, a tiny end-to-end run, trajectory-file errors and resume."""
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from models.checkpoint import save_checkpoint
+from models.distill import (TrajectoryFileError, collect_trajectories, consistency_loss, load_trajectories,
+                            mean_jacobi_passes, mixed_labels, train_student)
+from models.synthetic import random_model, random_prefix
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
+
+
+def synthetic_data(cfg, n: int, seed: int = 0) -> dict:
+    pre = random_prefix(cfg, n, seed)
+    rng = np.random.default_rng(seed)
+    return {"instruction": pre["instruction"].numpy(), "state": pre["state"].numpy(),
+            "proprio": pre["proprio"].numpy(), "actions": rng.uniform(-1, 1, (n, cfg.chunk, cfg.action_dim)),
+            "demo": np.arange(n) // 10, "task": np.array(["t"] * n)}
+
+
+def test_consistency_loss_zero_at_fixed_point_positive_elsewhere():
+    m = random_model("tiny", 0.3, seed=0)
+    pre = random_prefix(m.cfg, 4)
+    y_star = torch.randint(0, 256, (4, m.tokens_per_chunk))
+    assert consistency_loss(m, pre, y_star.clone(), y_star).item() == 0.0
+    y = y_star.clone()
+    y[:, 3] = (y[:, 3] + 1) % 256                  # one wrong token changes the inputs of positions 4..n-1
+    assert consistency_loss(m, pre, y, y_star).item() > 0.0
+    y2 = y_star.clone()
+    y2[:, -1] = (y2[:, -1] + 7) % 256              # the last token is never an input: no change
+    assert consistency_loss(m, pre, y2, y_star).item() == 0.0
+
+
+def test_mixed_labels_pick_demo_exactly_beyond_delta_max():
+    fp = np.array([[1, 1], [2, 2], [3, 3], [4, 4]])
+    gt = np.array([[9, 9], [8, 8], [7, 7], [6, 6]])
+    l1 = np.array([0.1, 0.5, 0.50001, 2.0])
+    lab = mixed_labels(fp, gt, l1, delta_max=0.5)
+    assert lab.tolist() == [[1, 1], [2, 2], [7, 7], [6, 6]]
+    assert mixed_labels(fp, gt, l1, 0.5, "teacher").tolist() == fp.tolist()
+    assert mixed_labels(fp, gt, l1, 0.5, "gt").tolist() == gt.tolist()
+    with pytest.raises(ValueError, match="valid: mixed, teacher, gt"):
+        mixed_labels(fp, gt, l1, 0.5, "soft")
+
+
+@pytest.fixture
+def teacher(tmp_path):
+    m = random_model("tiny", 0.3, seed=1, action_dim=4, chunk=3)
+    tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
+    path = save_checkpoint(tmp_path / "teacher", m, tok, InstructionTokenizer(max_len=m.cfg.instr_len),
+                           {"hyper": {"obs_keys": ["state", "proprio"]}})
+    return path, m, tok
+
+
+def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path):
+    path, m, tok = teacher
+    data = synthetic_data(m.cfg, 96)
+    gt = torch.as_tensor(tok.encode(data["actions"]).reshape(96, -1))
+    idx = np.arange(96)
+    tpath = collect_trajectories(m, tok, data, gt, idx, tmp_path / "traj.h5", batch=32)
+    traj = load_trajectories(tpath)
+    assert traj["trajectory"].shape == (96, m.tokens_per_chunk + 2, m.tokens_per_chunk)
+    before = mean_jacobi_passes(m, data, idx)
+    rec = train_student(path, tmp_path / "student", data, traj, idx, steps=150, batch=32, lr=3e-3, w=1.0,
+                        labels="teacher", consistency=True, delta_q=0.9, seed=0, record_extra={})
+    assert rec["val_jacobi_passes"]["teacher"] == pytest.approx(before)
+    assert rec["val_jacobi_passes"]["student"] < 0.8 * before, rec["val_jacobi_passes"]
+
+
+def test_trajectory_file_errors_and_resume(teacher, tmp_path):
+    path, m, tok = teacher
+    with pytest.raises(TrajectoryFileError, match="missing.*--stage trajectories"):
+        load_trajectories(tmp_path / "none.h5")
+    data = synthetic_data(m.cfg, 40)
+    gt = torch.as_tensor(tok.encode(data["actions"]).reshape(40, -1))
+    tpath = tmp_path / "t.h5"
+    collect_trajectories(m, tok, data, gt, np.arange(40), tpath, batch=16)
+    full = load_trajectories(tpath)
+    with h5py.File(tpath, "a") as f:              # simulate a crash after the first shard
+        for k in ("sample", "passes", "trajectory", "fixed_point", "gt", "teacher_l1"):
+            f[k].resize(16, 0)
+        f.attrs["complete"] = False
+    with pytest.raises(TrajectoryFileError, match="incomplete.*16 of 40"):
+        load_trajectories(tpath)
+    collect_trajectories(m, tok, data, gt, np.arange(40), tpath, batch=16)   # resumes
+    again = load_trajectories(tpath)
+    assert np.array_equal(again["sample"], full["sample"]) and np.array_equal(again["passes"], full["passes"])
+    with pytest.raises(TrajectoryFileError, match="other samples"):
+        collect_trajectories(m, tok, data, gt, np.arange(30), tpath, batch=16)
+    tpath.write_bytes(b"not an hdf5 file")
+    with pytest.raises(TrajectoryFileError, match="corrupt"):
+        load_trajectories(tpath)

@@ -1,0 +1,50 @@
+"""Regression gates on the shipped checkpoints and the committed prefixes: the deterministic decode figures must
+match results/regress/baseline.json, and the orderings the seed claims must hold. (Wall-clock ratios are checked by
+`make bench-regress`, a benchmark, not here.)"""
+import json
+
+import pytest
+
+from bench.regress import BASELINE, deterministic_figures, prefixes_path
+
+BASE = json.loads(BASELINE.read_text()) if BASELINE.is_file() else {"suites": {}}
+# Means may move by float32 ties (a 1-token and a block forward can disagree in the last bit on another CPU);
+# on the machine that made the baseline they match exactly.
+TOL = 0.05
+
+
+def test_baseline_covers_metaworld():
+    assert "metaworld" in BASE["suites"], "results/regress/baseline.json must hold the Meta-World baseline"
+
+
+@pytest.fixture(scope="module", params=sorted(BASE["suites"]))
+def figures(request):
+    suite = request.param
+    assert prefixes_path(suite).is_file()
+    return suite, deterministic_figures(suite), BASE["suites"][suite]
+
+
+def test_deterministic_figures_match_baseline(figures):
+    suite, now, base = figures
+    assert set(now) == set(base), f"{suite}: methods changed: {sorted(set(now) ^ set(base))}"
+    for label, ref in base.items():
+        f = now[label]
+        assert f["iterations_mean"] == pytest.approx(ref["iterations_mean"], abs=TOL), (suite, label, "iterations")
+        assert f["iterations_max"] <= ref["iterations_max"] + 1, (suite, label, "max iterations")
+        assert f["fixed_tokens_mean"] == pytest.approx(ref["fixed_tokens_mean"], abs=TOL), (suite, label, "fixed")
+        assert f["agreement_ar"] == pytest.approx(ref["agreement_ar"], abs=0.01), (suite, label, "agreement")
+
+
+def test_orderings_the_seed_claims(figures):
+    suite, now, base = figures
+    assert now["jacobi"]["agreement_ar"] >= 0.99                    # Jacobi reproduces AR (float32 ties aside)
+    for label, f in now.items():
+        if "sigma=" in label:
+            sigma = int(label.split("sigma=")[1].rstrip(")"))
+            assert f["iterations_max"] <= sigma, (label, "early exit ran past sigma")
+    assert now["jacobi"]["iterations_mean"] < now["ar"]["iterations_mean"]
+    if "consistency" in now:
+        assert now["consistency"]["iterations_mean"] < now["jacobi"]["iterations_mean"]
+        assert now["consistency"]["fixed_tokens_mean"] > now["jacobi"]["fixed_tokens_mean"]
+        for label in ("ceed(sigma=16)", "ceed(sigma=8)"):
+            assert now[label]["iteration_speedup"] >= base[label]["iteration_speedup"] - TOL
