@@ -89,9 +89,12 @@ def test_lazy_image():
     assert type(plain) is dict and set(plain) == {"state", "proprio", "eef_pos", "image"}
     obs2, _, _, _, info = env.step(np.zeros(7))
     assert {"success", "subgoals"} <= set(info)
-    env.step(np.zeros(7))
-    with pytest.raises(RuntimeError, match="stepped"):
-        obs2["image"]
+    ref2 = env.render_obs_image()                                        # obs2's state, rendered eagerly
+    for _ in range(5):
+        env.step(np.r_[np.ones(3), np.zeros(3), 1.0])
+    env.reset(seed=2)                                                    # new episode: fixtures move too
+    np.testing.assert_array_equal(obs2["image"], ref2)                   # a stored obs still shows its own state
+    assert not np.array_equal(env.render_obs_image(), ref2)
     assert env.render_obs_image().shape == (64, 64, 3)
 
 

@@ -2,10 +2,11 @@
 
 Rendering on demand: the "image" entry of an observation is rendered only when somebody reads it. Observations are
 `LazyImageObs` dicts; obs["image"] (or iterating / copying the dict) renders the agent-view frame of the state the
-observation was taken in and caches it. Reading it after the env has stepped again raises, because the simulator
-no longer holds that state. `env.render_obs_image()` renders the current state explicitly, and
-`make_env(render_every_step=True)` renders eagerly on every reset/step (for measuring, or for code that pickles
-observations). The expert reads only "state" and "proprio", so expert rollouts never render.
+observation was taken in and caches it. Each observation keeps a copy of qpos (and the episode's fixture poses), so
+reading it later -- after more steps, as a collector that stores observations and writes them at the end does --
+still renders that observation's state (on a scratch MjData). `env.render_obs_image()` renders the current state
+explicitly, and `make_env(render_every_step=True)` renders eagerly on every reset/step (for measuring).
+The expert reads only "state" and "proprio", so expert rollouts never render.
 """
 from __future__ import annotations
 
@@ -60,16 +61,13 @@ def _aim_camera(m, cam, pos, lookat, fovy):
 class LazyImageObs(dict):
     """dict whose "image" value is produced by a callback on first access (see module docstring)."""
 
-    def __init__(self, data, render, env, tick):
+    def __init__(self, data, render):
         super().__init__(data)
-        self._render, self._env, self._tick = render, env, tick
+        self._render = render          # () -> image of the state this observation was taken in, or None
 
     def __missing__(self, key):
         if key != "image" or self._render is None:
             raise KeyError(key)
-        if self._env._tick != self._tick:
-            raise RuntimeError("obs['image'] read after the env stepped on; render it before the next step() "
-                               "or call env.render_obs_image() for the current state")
         img = self._render()
         self["image"] = img
         return img
@@ -134,6 +132,8 @@ class LiberoLongEnv(gym.Env):
         if full_mesh:
             self._vopt.geomgroup[1] = 1
         self._tick = 0
+        self._scratch = mujoco.MjData(self._m)     # for rendering observations of past states
+        self._fixture_poses = (np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros((0, 4)))
         self._t = 0
         self._rng = np.random.default_rng()
         n_state = 7 * len(self.items) + len(self.scene.art_qpos)
@@ -176,6 +176,8 @@ class LiberoLongEnv(gym.Env):
         self._raw = self.scene.reset()
         self._t = 0
         self._tick += 1
+        ids = np.array([self.scene.body_ids[it.name] for it in self.items if it.fixture], dtype=int)
+        self._fixture_poses = (ids, self._m.body_pos[ids].copy(), self._m.body_quat[ids].copy())
         n, ok = evaluate(self.goal, self.scene)
         return self._obs(), {"success": ok, "subgoals": n}
 
@@ -214,16 +216,32 @@ class LiberoLongEnv(gym.Env):
                 "proprio": np.concatenate([eef, r["robot0_eef_quat"], r["robot0_gripper_qpos"]]).astype(np.float32)}
         if self.use_image and self.render_every_step:
             data["image"] = self.render_obs_image()
-        lazy = self.use_image and not self.render_every_step
-        return LazyImageObs(data, self.render_obs_image if lazy else None, self, self._tick)
+        render = None
+        if self.use_image and not self.render_every_step:
+            qpos, fixtures = self._d.qpos.copy(), self._fixture_poses
+            render = lambda: self._render_snapshot(qpos, fixtures)
+        return LazyImageObs(data, render)
 
-    def render_obs_image(self) -> np.ndarray:
-        """Agent-view RGB uint8 (H, W, 3) of the current simulator state."""
+    def _render_snapshot(self, qpos, fixtures):
+        # always via the scratch data, so an image read now and one read later are bit-identical (the live
+        # data's xpos lag its qpos by one physics substep after mj_step)
+        m, ids = self._m, fixtures[0]
+        live = m.body_pos[ids].copy(), m.body_quat[ids].copy()
+        m.body_pos[ids], m.body_quat[ids] = fixtures[1], fixtures[2]
+        try:
+            return self.render_obs_image(qpos)
+        finally:
+            m.body_pos[ids], m.body_quat[ids] = live
+
+    def render_obs_image(self, qpos=None) -> np.ndarray:
+        """Agent-view RGB uint8 (H, W, 3) of the current simulator state (or of configuration `qpos`)."""
+        self._scratch.qpos[:] = self._d.qpos if qpos is None else qpos
+        mujoco.mj_forward(self._m, self._scratch)
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self._m, self.image_size, self.image_size)
             if not _LIVE_RENDERERS:
                 atexit.unregister(_close_renderers)
                 atexit.register(_close_renderers)
             _LIVE_RENDERERS.add(self._renderer)
-        self._renderer.update_scene(self._d, camera=self._camera, scene_option=self._vopt)
+        self._renderer.update_scene(self._scratch, camera=self._camera, scene_option=self._vopt)
         return self._renderer.render().copy()
