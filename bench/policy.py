@@ -59,7 +59,7 @@ class TokenPolicy:
         opts = dict(self.options)
         if "seed" in opts:
             opts["seed"] = (self._salt + self._calls) % 2**31
-        res, prefill_s, decode_s = self.decoder.run(self.model, prefix, **opts)
+        res, prefill_s, decode_s = self.decoder.run(self.model, prefix, validate=False, **opts)
         actions = tokens_to_actions(self.action_tok, res.tokens, self.model.cfg.action_dim)[0]
         latency = time.perf_counter() - t0
         m = {k: int(v[0]) for k, v in decode_metrics(res).items()}

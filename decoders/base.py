@@ -6,6 +6,7 @@ declared with types and checks, so an unknown decoder or a bad option fails befo
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -65,10 +66,10 @@ class Decoder:
             out[key] = val
         return out
 
-    def run(self, model, prefix: dict, n: int | None = None, **options):
-        """prefill + decode with validated options; returns (DecodeResult, prefill seconds, decode seconds)."""
-        import time
-        opts = self.resolve(model, **options)
+    def run(self, model, prefix: dict, n: int | None = None, validate: bool = True, **options):
+        """prefill + decode; returns (DecodeResult, prefill seconds, decode seconds). `validate=False` skips the
+        option checks for callers that resolved the options once (a policy's hot path)."""
+        opts = self.resolve(model, **options) if validate else options
         n = model.tokens_per_chunk if n is None else n
         t0 = time.perf_counter()
         pre = (self.prefill or _default_prefill)(model, prefix, **opts)

@@ -23,7 +23,7 @@ from .transformer import ModelConfig, TokenModel
 # Per-suite defaults: what the policy perceives and the model size (small enough to train on 2 CPU cores).
 SUITE_DEFAULTS = {
     "metaworld": dict(obs_keys=("state", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=12,
-                      steps=6000, batch=128, lr=1e-3),
+                      steps=5000, batch=128, lr=1e-3, state_encoder="mlp"),
     "libero_long": dict(obs_keys=("image", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=16,
                         steps=6000, batch=64, lr=5e-4),
 }
@@ -37,10 +37,11 @@ def git_rev() -> str:
         return "unknown"
 
 
-def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1):
+def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
+               state_encoder="chunk"):
     a = samples["actions"]
     cfg = ModelConfig(action_dim=a.shape[-1], chunk=chunk, d_model=d_model, n_layers=n_layers, n_heads=n_heads,
-                      instr_len=instr_len, dropout=dropout, suite=suite.name,
+                      instr_len=instr_len, dropout=dropout, suite=suite.name, state_encoder=state_encoder,
                       state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
                       proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0)
@@ -121,7 +122,7 @@ def main(argv=None):
                                      binary_dims=suite.binary_action_dims)
     tokens = action_tokens(action_tok, data["actions"])
     model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
-                       d["n_layers"], d["n_heads"], d["instr_len"])
+                       d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"))
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=d["lr"], weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"], pct_start=max(0.05, 2.0 / d["steps"]))

@@ -33,6 +33,8 @@ class ModelConfig:
     instr_len: int = 16
     state_dim: int = 0             # low-dimensional perception, split into tokens of `state_chunk` values
     state_chunk: int = 3
+    state_encoder: str = "chunk"   # chunk: one token per state_chunk values; mlp: an MLP of the whole state -> state_tokens
+    state_tokens: int = 8
     image_size: int = 0            # square RGB camera image; 0 = no camera
     patch: int = 8
     proprio_dim: int = 0
@@ -44,7 +46,9 @@ class ModelConfig:
 
     @property
     def n_state_tokens(self) -> int:
-        return math.ceil(self.state_dim / self.state_chunk) if self.state_dim else 0
+        if not self.state_dim:
+            return 0
+        return self.state_tokens if self.state_encoder == "mlp" else math.ceil(self.state_dim / self.state_chunk)
 
     @property
     def n_image_tokens(self) -> int:
@@ -134,7 +138,17 @@ class TokenModel(nn.Module):
         self.action_emb = nn.Embedding(cfg.vocab_size, d)
         self.pos_emb = nn.Embedding(cfg.max_len, d)
         if cfg.state_dim:
-            self.state_in = nn.Linear(cfg.state_chunk, d)
+            if cfg.state_encoder not in ("chunk", "mlp"):
+                raise ValueError(f"unknown state_encoder {cfg.state_encoder!r}; valid: chunk, mlp")
+            if cfg.state_encoder == "mlp":
+                # Every token sees the whole state (as a vision encoder's patch tokens see the whole image), so
+                # differences such as goal - hand are one linear map away instead of an attention pattern.
+                self.state_mlp = nn.Sequential(nn.Linear(cfg.state_dim, 2 * d), nn.GELU(),
+                                               nn.Linear(2 * d, cfg.n_state_tokens * d))
+            else:
+                # One projection per chunk: the chunks hold different quantities (hand, object, goal, ...).
+                self.state_w = nn.Parameter(torch.randn(cfg.n_state_tokens, cfg.state_chunk, d) * 0.02)
+                self.state_b = nn.Parameter(torch.zeros(cfg.n_state_tokens, d))
             self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
             self.register_buffer("state_std", torch.ones(cfg.state_dim))
         if cfg.image_size:
@@ -235,9 +249,12 @@ class TokenModel(nn.Module):
         parts = [self.instr_emb(instr)]
         if c.state_dim:
             s = (prefix["state"].to(dt) - self.state_mean) / self.state_std
-            pad = c.n_state_tokens * c.state_chunk - c.state_dim
-            s = F.pad(s, (0, pad)).view(s.shape[0], c.n_state_tokens, c.state_chunk)
-            parts.append(self.state_in(s))
+            if c.state_encoder == "mlp":
+                parts.append(self.state_mlp(s).view(s.shape[0], c.n_state_tokens, c.d_model))
+            else:
+                pad = c.n_state_tokens * c.state_chunk - c.state_dim
+                s = F.pad(s, (0, pad)).view(s.shape[0], c.n_state_tokens, c.state_chunk)
+                parts.append(torch.einsum("btc,tcd->btd", s, self.state_w) + self.state_b)
         if c.image_size:
             img = prefix["image"]                                        # (B, H, W, 3) uint8
             B, p = img.shape[0], c.patch
