@@ -70,14 +70,15 @@ def make_method(suite: str, decoder: str, options: dict | None = None, model: st
 
 
 def preset(name: str, suite: str) -> list[Method]:
-    """bench: the comparison table; table7: exit points x {teacher, student} (the seed's appendix table)."""
+    """bench: the comparison table (with a student: every exit point on teacher and student, the seed's Table 7);
+    table7: only the exit-point grid."""
     if name == "bench":
         ms = [make_method(suite, "ar", model="teacher"), make_method(suite, "jacobi", model="teacher")]
         ms += [make_method(suite, "early_exit", {"sigma": s}, "teacher") for s in (16, 12, 8, 4)]
         ms.append(make_method(suite, "fastv", {"k": 2, "ratio": 0.5}, "teacher"))
-        if has_student(suite):
-            ms += [make_method(suite, "consistency"), make_method(suite, "ceed"),
-                   make_method(suite, "ceed", {"sigma": 8})]
+        if has_student(suite):     # the student rows double as the seed's Table 7 (exit points with consistency)
+            ms += [make_method(suite, "consistency")] + [make_method(suite, "ceed", {"sigma": s})
+                                                         for s in (16, 12, 8, 4)]
         return ms
     if name == "table7":
         if not has_student(suite):

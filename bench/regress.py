@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from decoders import get_decoder
+from models.data import to_prefix
 
 from .env_info import environment
 from .metrics import agreement, decode_metrics
@@ -42,7 +43,7 @@ def prefixes_path(suite: str) -> Path:
     return REGRESS / f"{suite}_prefixes.npz"
 
 
-def load_prefixes(suite: str, itok_len: int | None = None) -> dict[str, np.ndarray]:
+def load_prefixes(suite: str) -> dict[str, np.ndarray]:
     p = prefixes_path(suite)
     if not p.is_file():
         raise FileNotFoundError(f"no recorded prefixes {p}; run `python -m bench.regress record --suite {suite}`")
@@ -86,11 +87,9 @@ def record_prefixes(suite_name: str, episodes: int, every: int) -> Path:
     return out
 
 
-def _batches(pre: dict[str, np.ndarray]):
-    n = len(pre["instruction"])
-    for s in range(0, n, BATCH):
-        yield {k: torch.as_tensor(v[s:s + BATCH]) if k in ("instruction", "image")
-               else torch.as_tensor(v[s:s + BATCH]).float() for k, v in pre.items()}
+def _batches(pre: dict[str, np.ndarray], size: int = BATCH):
+    for s in range(0, len(pre["instruction"]), size):
+        yield to_prefix({k: v[s:s + size] for k, v in pre.items()})
 
 
 def methods_for(suite: str):
@@ -133,8 +132,7 @@ def wall_speedups(suite: str, repeats: int = 3) -> dict[str, float]:
     torch.set_num_threads(1)
     pre = load_prefixes(suite)
     n_pre = min(len(pre["instruction"]), 48)
-    singles = [{k: (torch.as_tensor(v[i:i + 1]) if k in ("instruction", "image") else
-                    torch.as_tensor(v[i:i + 1]).float()) for k, v in pre.items()} for i in range(n_pre)]
+    singles = list(_batches({k: v[:n_pre] for k, v in pre.items()}, size=1))
     models = {mdl: load_checkpoint(checkpoint_path(suite, mdl), suite=suite)[0]
               for mdl in {m[3] for m in methods_for(suite)}}
     lat: dict[str, list[float]] = {m[0]: [] for m in methods_for(suite)}
