@@ -197,9 +197,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tolerance", type=float, default=0.15)
     a = ap.parse_args(argv)
     from suites import SUITES
-    suites = a.suite or [s for s in SUITES if (checkpoint_path(s, "teacher") / "config.json").is_file()
-                         and prefixes_path(s).is_file() or a.command == "record"
-                         and (checkpoint_path(s, "teacher") / "config.json").is_file()]
+    shipped = [s for s in SUITES if (checkpoint_path(s, "teacher") / "config.json").is_file()]
+    # record needs only a teacher; baseline and check also need the recorded prefixes
+    suites = a.suite or [s for s in shipped if a.command == "record" or prefixes_path(s).is_file()]
     if a.command == "record":
         for s in suites:
             print(f"recorded {record_prefixes(s, a.episodes, a.every)}")

@@ -18,7 +18,7 @@ def models64():
 
 
 def test_prefix_count():
-    assert sum(b for *_, b, _ in [(c[0], c[1], c[2], c[3]) for c in N_PREFIX_CASES]) >= 500
+    assert sum(batch for _, _, batch, _ in N_PREFIX_CASES) >= 500
 
 
 @pytest.mark.parametrize("size", list(SIZES))
