@@ -17,18 +17,27 @@ def _np(x):
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
+def token_masks(tr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For one trajectory (rows 0..passes, n): per row and position, whether the token equals its final value,
+    whether it keeps that value to the end, and whether some earlier position is still wrong in that row."""
+    correct = tr == tr[-1]
+    kept = np.flip(np.cumprod(np.flip(correct, 0), 0), 0).astype(bool)
+    wrong = ~correct
+    earlier_wrong = np.cumsum(wrong, axis=1) - wrong > 0
+    return correct, kept, earlier_wrong
+
+
 def fixed_tokens(trajectory, passes) -> np.ndarray:
     """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed-token counts; the final value is row `passes`."""
     traj, passes = _np(trajectory), _np(passes)
     out = np.zeros(len(traj), dtype=np.int64)
     for b, (tr, p) in enumerate(zip(traj, passes)):
+        if p == 0:
+            continue
         tr = tr[: p + 1]
-        correct = tr == tr[-1]                                         # (p+1, n)
-        kept = np.flip(np.cumprod(np.flip(correct, 0), 0), 0).astype(bool)  # correct from row t to the end
-        t_reach = np.argmax(kept[1:], axis=0) + 1 if p > 0 else np.zeros(tr.shape[1], dtype=int)
-        wrong = ~correct
-        earlier_wrong = np.cumsum(wrong, axis=1) - wrong > 0          # some position j < i wrong, per row
-        out[b] = int(earlier_wrong[t_reach, np.arange(tr.shape[1])].sum()) if p > 0 else 0
+        _, kept, earlier_wrong = token_masks(tr)
+        t_reach = np.argmax(kept[1:], axis=0) + 1                      # first pass from which it stays final
+        out[b] = int(earlier_wrong[t_reach, np.arange(tr.shape[1])].sum())
     return out
 
 

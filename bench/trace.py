@@ -10,15 +10,15 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from .metrics import token_masks
+
 WRONG, RIGHT, FIXED = (150, 150, 150), (60, 180, 75), (40, 90, 220)
 
 
 def trajectory_image(traj: np.ndarray, passes: int, scale: int = 6) -> np.ndarray:
     """(R+1, n) tokens -> RGB image (rows = passes 0..passes, columns = positions), each cell scale x scale."""
     tr = traj[: passes + 1]
-    correct = tr == tr[-1]
-    kept = np.flip(np.cumprod(np.flip(correct, 0), 0), 0).astype(bool)
-    wrong_before = (np.cumsum(~correct, 1) - ~correct) > 0
+    correct, kept, wrong_before = token_masks(tr)
     img = np.empty((*tr.shape, 3), np.uint8)
     img[:] = WRONG
     img[correct] = RIGHT
