@@ -42,8 +42,10 @@ def versions() -> dict[str, str]:
     return out
 
 
-def environment() -> dict:
-    return {"device": f"cpu: {cpu_model()}", "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+def environment(threads: int | None = None) -> dict:
+    """`threads`: the torch threads the timed code ran with, where that is not this process's setting (workers)."""
+    return {"device": f"cpu: {cpu_model()}", "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads() if threads is None else threads,
             "git_revision": git_revision(), "versions": versions(), "platform": platform.platform(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 

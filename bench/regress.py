@@ -149,7 +149,7 @@ def wall_speedups(suite: str, repeats: int = 3) -> dict[str, float]:
 
 
 def make_baseline(suites: list[str]) -> dict:
-    base = {"environment": environment(), "batch": BATCH, "suites": {}}
+    base = {"environment": environment(threads=1), "batch": BATCH, "suites": {}}
     for s in suites:
         figs = deterministic_figures(s)
         for label, sp in wall_speedups(s).items():

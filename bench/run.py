@@ -176,7 +176,7 @@ def main(argv=None) -> int:
     done = journal.done()
     jobs = [(mi, t, e) for t in tasks for e in range(a.first_episode, a.first_episode + a.episodes)
             for mi, m in enumerate(methods) if (m.label, t, e) not in done]
-    meta = {"config": config, "environment": environment(),
+    meta = {"config": config, "environment": environment(threads=a.threads),
             "seeds": {t: [suite.seed(t, "eval", e) for e in range(a.first_episode, a.first_episode + a.episodes)]
                       for t in tasks},
             "models": {m.label: _model_record(a.suite, m) for m in methods}, "status": "running"}

@@ -9,7 +9,8 @@ L_C + w * L_AR, where
          both sides, so their KL is exactly zero, as CLLM's mask makes it);
   L_AR = cross-entropy on mixed labels: the teacher's fixed point, replaced by the demonstration's tokens where the
          teacher's action is farther than delta_max (L1) from the demonstration (Eq. 6 with mixed labels).
-Both stages resume: stage 1 appends shards to its HDF5 file, stage 2 reads a finished file only.
+Both stages resume: stage 1 appends shards to its HDF5 file (stage 2 reads a finished file only); stage 2 writes
+its training state every --save-every steps and `--resume` continues it.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import action_tokens, build_samples, to_prefix, tokens_to_actions
-from .train import evaluate, git_rev, split_demos
+from .train import evaluate, git_rev, load_train_state, save_train_state, split_demos
 
 LABELS = ("mixed", "teacher", "gt")
 
@@ -132,7 +133,10 @@ def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, see
 
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
-                  record_extra: dict) -> dict:
+                  record_extra: dict, state_path: Path | None = None, save_every: int = 0,
+                  resume: bool = False) -> dict:
+    """Stage 2. With `state_path` and `save_every`, every `save_every` steps the training state is written, and
+    `resume` continues from it bit for bit (the settings must match)."""
     student, atok, itok, tcfg = load_checkpoint(teacher_path)
     teacher_passes = mean_jacobi_passes(student, data, val_idx)
     delta_max = float(np.quantile(traj["teacher_l1"], delta_q))
@@ -145,8 +149,14 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=max(0.05, 2 / steps))
     g = torch.Generator().manual_seed(seed)
-    t0, history = time.time(), []
-    bar = tqdm(range(steps), desc="distill", mininterval=2)
+    hyper = {"steps": steps, "batch": batch, "lr": lr, "w": w, "labels": labels, "consistency": consistency,
+             "delta_quantile": delta_q, "teacher": str(teacher_path), "n_traj": int(len(lab))}
+    t0, history, start = time.time(), [], 0
+    if resume:
+        start, history, elapsed = load_train_state(state_path, student, opt, sched, g, hyper, seed)
+        t0 -= elapsed
+        print(f"resumed from {state_path} at step {start}")
+    bar = tqdm(range(start, steps), desc="distill", mininterval=2, initial=start, total=steps)
     for step in bar:
         b = torch.randint(len(lab), (batch,), generator=g)
         pre = _prefix_batch(data, traj["sample"][b.numpy()])
@@ -166,6 +176,8 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
             history.append({"step": step + 1, "l_c": loss_c.item(), "l_ar": loss_ar.item(),
                             "wall_s": round(time.time() - t0, 1)})
             tqdm.write(json.dumps(history[-1]))
+        if state_path is not None and save_every and (step + 1) % save_every == 0 and step + 1 < steps:
+            save_train_state(state_path, step + 1, student, opt, sched, g, hyper, seed, history, time.time() - t0)
     student.eval()
     gt_val = action_tokens(atok, data["actions"])
     ev = evaluate(student, data, gt_val, val_idx)
@@ -187,13 +199,13 @@ def main(argv=None):
     ap.add_argument("--suite", required=True)
     ap.add_argument("--stage", choices=("all", "trajectories", "train"), default="all")
     ap.add_argument("--teacher", help="default models/checkpoints/<suite>/teacher")
-    ap.add_argument("--data", help="demos HDF5 (default data/<suite>_demos.hdf5)")
+    ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
     ap.add_argument("--traj", help="trajectory file (default runs/distill/<suite>/trajectories.h5)")
     ap.add_argument("--out", help="default models/checkpoints/<suite>/student")
     ap.add_argument("--every", type=int, default=2, help="use every k-th training step as an observation")
-    ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--batch", type=int, default=128)
-    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--steps", type=int, default=2500)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--w", type=float, default=1.0, help="weight of L_AR")
     ap.add_argument("--labels", choices=LABELS, default="mixed")
     ap.add_argument("--no-consistency", action="store_true", help="ablation: L_AR only")
@@ -201,6 +213,8 @@ def main(argv=None):
                     help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--save-every", type=int, default=250, help="stage 2: write the training state every N steps")
+    ap.add_argument("--resume", action="store_true", help="stage 2: continue an interrupted training")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -208,7 +222,7 @@ def main(argv=None):
     from suites.collect import load_demos
     teacher_path = Path(a.teacher or f"models/checkpoints/{a.suite}/teacher")
     teacher, atok, itok, tcfg = load_checkpoint(teacher_path, suite=a.suite)
-    demos = load_demos(Path(a.data or f"data/{a.suite}_demos.hdf5"))
+    demos = load_demos(a.data or f"data/{a.suite}_demos.hdf5")   # one file or comma-separated files
     obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])
     data = build_samples(demos, teacher.cfg.chunk, itok, obs_keys)
     val_demos = np.array(tcfg["record"].get("val_demos", []), dtype=int)
@@ -224,7 +238,9 @@ def main(argv=None):
         rec = train_student(teacher_path, Path(a.out or f"models/checkpoints/{a.suite}/student"), data, traj,
                             val_idx, a.steps, a.batch, a.lr, a.w, a.labels, not a.no_consistency,
                             a.delta_quantile, a.seed, {"trajectories": str(traj_path), "n_samples": len(traj["sample"]),
-                                                       "teacher_mean_passes_train": float(traj["passes"].mean())})
+                                                       "teacher_mean_passes_train": float(traj["passes"].mean())},
+                            state_path=Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt"),
+                            save_every=a.save_every, resume=a.resume)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
 
 

@@ -77,7 +77,7 @@ def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: in
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
-    ap.add_argument("--data", help="demos HDF5 (default data/<suite>_demos.hdf5)")
+    ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
     ap.add_argument("--out", help="checkpoint folder (default models/checkpoints/<suite>/teacher)")
     ap.add_argument("--steps", type=int)
     ap.add_argument("--batch", type=int)
@@ -90,6 +90,10 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     ap.add_argument("--eval-every", type=int, default=500)
+    ap.add_argument("--save-every", type=int, default=500,
+                    help="every N steps write the checkpoint so far (record marks it partial) and the training state")
+    ap.add_argument("--resume", action="store_true", help="continue from the training state of an interrupted run")
+    ap.add_argument("--state", help="training-state file (default runs/train/<suite>_<out folder name>.pt)")
     a = ap.parse_args(argv)
 
     from suites import get_suite
@@ -108,8 +112,9 @@ def main(argv=None):
         d["obs_keys"] = tuple(a.obs.split(","))
     if a.threads:
         torch.set_num_threads(a.threads)
-    data_path = Path(a.data or f"data/{a.suite}_demos.hdf5")
+    data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files
     out = Path(a.out or f"models/checkpoints/{a.suite}/teacher")
+    state_path = Path(a.state or f"runs/train/{a.suite}_{out.name}.pt")
     torch.manual_seed(a.seed)
 
     demos = load_demos(data_path)
@@ -130,8 +135,21 @@ def main(argv=None):
     print(f"{len(demos)} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
           f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
           f"torch threads {torch.get_num_threads()}")
-    t0, history = time.time(), []
-    bar = tqdm(range(d["steps"]), desc=f"train {a.suite}", mininterval=2)
+    hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    t0, history, start = time.time(), [], 0
+    if a.resume:
+        start, history, elapsed = load_train_state(state_path, model, opt, sched, g, hyper, a.seed)
+        t0 -= elapsed
+        print(f"resumed from {state_path} at step {start}")
+
+    def record(partial: bool) -> dict:
+        return {"kind": "teacher", "objective": "AR cross-entropy (behaviour cloning)", "data": str(data_path),
+                "n_demos": len(demos), "val_demos": val_demos.tolist(), "seed": a.seed, "git_rev": git_rev(),
+                "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
+                "hyper": hyper, "history": history,
+                **({"partial": f"step {history[-1]['step'] if history else 0} of {d['steps']}"} if partial else {})}
+
+    bar = tqdm(range(start, d["steps"]), desc=f"train {a.suite}", mininterval=2, initial=start, total=d["steps"])
     for step in bar:
         b = train_idx[torch.randint(len(train_idx), (d["batch"],), generator=g).numpy()]
         logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}),
@@ -148,12 +166,41 @@ def main(argv=None):
             history.append({"step": step + 1, "train_loss": loss.item(), **{f"val_{k}": v for k, v in ev.items()},
                             "wall_s": round(time.time() - t0, 1)})
             tqdm.write(json.dumps(history[-1]))
-    record = {"kind": "teacher", "objective": "AR cross-entropy (behaviour cloning)", "data": str(data_path),
-              "n_demos": len(demos), "val_demos": val_demos.tolist(), "seed": a.seed, "git_rev": git_rev(),
-              "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
-              "hyper": {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}, "history": history}
-    save_checkpoint(out, model.eval(), action_tok, instr_tok, record)
-    print(f"saved {out} after {record['train_wall_s']} s")
+        if a.save_every and (step + 1) % a.save_every == 0 and step + 1 < d["steps"]:
+            save_checkpoint(out, model.eval(), action_tok, instr_tok, record(partial=True))
+            model.train()
+            save_train_state(state_path, step + 1, model, opt, sched, g, hyper, a.seed, history, time.time() - t0)
+    rec = record(partial=False)
+    save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
+    print(f"saved {out} after {rec['train_wall_s']} s")
+
+
+def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):
+    """Everything needed to continue bit-for-bit: weights, optimiser, schedule, both RNG streams, history."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"step": step, "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "hyper": hyper, "seed": seed,
+                "history": history, "elapsed": elapsed}, tmp)
+    tmp.replace(path)                       # atomic: an interrupt never leaves a half-written state
+
+
+def load_train_state(path: Path, model, opt, sched, gen, hyper, seed):
+    if not path.is_file():
+        raise SystemExit(f"--resume: no training state at {path} (it is written every --save-every steps)")
+    try:
+        st = torch.load(path, weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise SystemExit(f"--resume: training state {path} is unreadable ({e}); delete it to start over")
+    if st["hyper"] != hyper or st["seed"] != seed:
+        raise SystemExit(f"--resume: {path} was written with other settings (hyper {st['hyper']}, seed {st['seed']}); "
+                         f"now hyper {hyper}, seed {seed}")
+    model.load_state_dict(st["model"])
+    opt.load_state_dict(st["opt"])
+    sched.load_state_dict(st["sched"])
+    gen.set_state(st["gen"])
+    torch.set_rng_state(st["torch_rng"])
+    return st["step"], st["history"], st["elapsed"]
 
 
 if __name__ == "__main__":

@@ -277,13 +277,21 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     return summary
 
 
-def load_demos(path: str | os.PathLike, tasks: Iterable[str] | None = None,
+def load_demos(path: str | os.PathLike | list, tasks: Iterable[str] | None = None,
                obs_keys: Iterable[str] | None = None) -> list[dict[str, Any]]:
     """Read demos as [{name, obs: {key: array}, actions, task, instruction, seed, success}].
 
+    `path` may be several files (a list, or one string with comma-separated paths, e.g. collections run in
+    parallel on disjoint task sets); their demos are concatenated in the order given.
     Also reads plain robomimic/LIBERO files: a missing task falls back to the file name (LIBERO's
     "<task>_demo.hdf5"), a missing instruction to data.attrs["problem_info"]["language_instruction"]."""
+    if isinstance(path, (list, tuple)) or "," in str(path):
+        parts = list(path) if isinstance(path, (list, tuple)) else [q for q in str(path).split(",") if q]
+        return [d for q in parts for d in load_demos(q, tasks, obs_keys)]
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"demonstration file {path} does not exist; collect it with "
+                                f"`python -m suites.collect --suite <suite> --demos 50 --out {path}`")
     want_tasks = set(tasks) if tasks is not None else None
     keys = list(obs_keys) if obs_keys is not None else None
     out = []

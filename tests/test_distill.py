@@ -91,3 +91,19 @@ def test_trajectory_file_errors_and_resume(teacher, tmp_path):
     tpath.write_bytes(b"not an hdf5 file")
     with pytest.raises(TrajectoryFileError, match="corrupt"):
         load_trajectories(tpath)
+
+
+def test_student_training_resumes_bit_for_bit(teacher, tmp_path):
+    from safetensors.torch import load_file
+    path, m, tok = teacher
+    data = synthetic_data(m.cfg, 32)
+    gt = torch.as_tensor(tok.encode(data["actions"]).reshape(32, -1))
+    traj = load_trajectories(collect_trajectories(m, tok, data, gt, np.arange(32), tmp_path / "t.h5", batch=16))
+    kw = dict(data=data, traj=traj, val_idx=np.arange(32), steps=8, batch=8, lr=3e-3, w=1.0, labels="mixed",
+              consistency=True, delta_q=0.9, seed=0, record_extra={}, state_path=tmp_path / "s.pt", save_every=4)
+    train_student(path, tmp_path / "full", **kw)            # leaves the state of step 4, as an interrupt would
+    train_student(path, tmp_path / "resumed", resume=True, **kw)
+    a, b = load_file(str(tmp_path / "full/model.safetensors")), load_file(str(tmp_path / "resumed/model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(SystemExit, match="other settings"):
+        train_student(path, tmp_path / "x", resume=True, **{**kw, "w": 10.0})
