@@ -6,6 +6,7 @@ the student when the suite ships one (that is CEED) and the teacher otherwise; t
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,6 +68,33 @@ def make_method(suite: str, decoder: str, options: dict | None = None, model: st
         model = "student" if decoder == "early_exit" and has_student(suite) else "teacher"
     get_decoder(decoder).resolve(None, **options)        # fail fast on bad options, before any episode runs
     return Method(decoder, tuple(sorted(options.items())), model, alias)
+
+
+_SPEC = re.compile(r"^(?P<dec>[a-z_]+)(?:\((?P<opts>[^)]*)\))?(?:@(?P<model>.+))?$")
+
+
+def _value(v: str):
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    return v
+
+
+def parse_method(suite: str, spec: str) -> Method:
+    """A method from the label the tables print, e.g. `ar@teacher`, `early_exit(sigma=8)@student`,
+    `ceed(sigma=4)`, `jacobi(init=zeros)@runs/ablation/student_gt` (a checkpoint path): copy a row, rerun it."""
+    m = _SPEC.match(spec.strip())
+    if not m:
+        raise ValueError(f"bad method {spec!r}; write decoder(option=value,...)@model, e.g. early_exit(sigma=8)@student")
+    opts = {}
+    for kv in filter(None, (m["opts"] or "").split(",")):
+        if "=" not in kv:
+            raise ValueError(f"bad option {kv!r} in method {spec!r}; write option=value")
+        k, v = kv.split("=", 1)
+        opts[k.strip()] = _value(v.strip())
+    return make_method(suite, m["dec"], opts, m["model"])
 
 
 def preset(name: str, suite: str) -> list[Method]:

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from .env_info import environment
 from .journal import Journal
-from .methods import ALIASES, checkpoint_path, make_method, preset
+from .methods import ALIASES, checkpoint_path, make_method, parse_method, preset
 
 WARMUP_CALLS = 3
 _W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
@@ -106,6 +106,9 @@ def parse_args(argv):
     ap.add_argument("--suite", default="metaworld")
     ap.add_argument("--decoder", default="ar", help="a decoder, consistency, ceed, expert or random (see --list)")
     ap.add_argument("--preset", help="a list of methods instead of one decoder: bench | table7")
+    ap.add_argument("--methods", nargs="+", metavar="METHOD",
+                    help="explicit methods, as the tables label them: 'ar@teacher' 'early_exit(sigma=8)@student' "
+                         "'jacobi@PATH' (quote the parentheses)")
     ap.add_argument("--sigma", type=int, help="early exit point (early_exit, ceed)")
     ap.add_argument("--init", help="Jacobi initial guess: random | zeros")
     ap.add_argument("--fastv-k", type=int, help="FastV layer K")
@@ -128,8 +131,16 @@ def parse_args(argv):
 
 
 def resolve_methods(a) -> list:
+    if a.preset and a.methods:
+        raise ValueError("pass --preset or --methods, not both")
     if a.preset:
         return preset(a.preset, a.suite)
+    if a.methods:
+        ms = [parse_method(a.suite, spec) for spec in a.methods]
+        if len({m.label for m in ms}) < len(ms):
+            raise ValueError(f"--methods names a method twice (labels {[m.label for m in ms]}); two checkpoint "
+                             "folders with the same name need different names")
+        return ms
     opts = {k: v for k, v in (("sigma", a.sigma), ("init", a.init), ("k", a.fastv_k), ("ratio", a.fastv_ratio))
             if v is not None}
     return [make_method(a.suite, a.decoder, opts, a.model)]
@@ -155,7 +166,7 @@ def main(argv=None) -> int:
     except (KeyError, ValueError, FileNotFoundError) as e:
         print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
         return 2
-    out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or a.decoder}")
+    out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or ('methods' if a.methods else a.decoder)}")
     if (out / "episodes.jsonl").exists() and not a.resume:
         print(f"error: {out} already holds a run; pass --resume to complete it or choose another --out",
               file=sys.stderr)

@@ -86,6 +86,8 @@ def main(argv=None):
     ap.add_argument("--layers", type=int)
     ap.add_argument("--heads", type=int)
     ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio")
+    ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
+                    help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
     ap.add_argument("--val-share", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
@@ -110,6 +112,8 @@ def main(argv=None):
             d[k] = getattr(a, ak)
     if a.obs:
         d["obs_keys"] = tuple(a.obs.split(","))
+    if a.state_encoder:
+        d["state_encoder"] = a.state_encoder
     if a.threads:
         torch.set_num_threads(a.threads)
     data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files

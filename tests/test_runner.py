@@ -138,6 +138,11 @@ def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeyp
     (["--decoder", "beam"], "unknown decoder 'beam'; valid: ar, ceed, consistency"),
     (["--decoder", "early_exit", "--sigma", "0", "--model", "teacher"], "positive integer"),
     (["--decoder", "ar", "--sigma", "8"], "no option(s) ['sigma']"),
+    (["--methods", "jacobi(init=zeros"], "bad method 'jacobi(init=zeros'"),
+    (["--methods", "early_exit(sigma)@teacher"], "bad option 'sigma'"),
+    (["--methods", "early_exit(sigma=0)@teacher"], "positive integer"),
+    (["--methods", "ar@teacher", "ar@teacher"], "names a method twice"),
+    (["--methods", "ar@teacher", "--preset", "bench"], "not both"),
 ])
 def test_clear_errors(args, needle, capsys):
     rc = bench_run.main(["--workers", "1", *args])
@@ -150,3 +155,12 @@ def test_list_names_suites_tasks_and_decoders(capsys):
     text = capsys.readouterr().out
     for s in ("metaworld", "pick-place", "jacobi", "early_exit", "sigma", "fastv", "ratio", "consistency"):
         assert s in text
+
+
+def test_every_table_label_parses_back_to_its_method():
+    from bench.methods import parse_method, preset
+    for m in preset("bench", "metaworld") + preset("table7", "metaworld"):
+        again = parse_method("metaworld", m.label)
+        assert again.label == m.label and again.decoder == m.decoder and again.opts == m.opts
+    p = parse_method("metaworld", "fastv(k=2,ratio=0.25)@/some/where/ckpt")
+    assert p.opts == {"k": 2, "ratio": 0.25} and p.model == "/some/where/ckpt" and p.label == "fastv(k=2,ratio=0.25)@ckpt"
