@@ -39,7 +39,8 @@ class Method:
 
 
 def checkpoint_path(suite: str, model: str) -> Path:
-    if model in ("teacher", "student"):
+    """teacher, student, another checkpoint shipped for the suite (e.g. teacher_state), or a folder."""
+    if model in ("teacher", "student") or ("/" not in model and (CHECKPOINTS / suite / model).is_dir()):
         return CHECKPOINTS / suite / model
     return Path(model)
 
@@ -97,14 +98,15 @@ def parse_method(suite: str, spec: str) -> Method:
     return make_method(suite, m["dec"], opts, m["model"])
 
 
-def preset(name: str, suite: str) -> list[Method]:
+def preset(name: str, suite: str, teacher: str = "teacher") -> list[Method]:
     """bench: the comparison table (with a student: every exit point on teacher and student, the seed's Table 7);
-    table7: only the exit-point grid."""
+    table7: only the exit-point grid. `teacher` swaps the teacher rows' model (e.g. teacher_state); the student rows
+    are added only with the default teacher, the one the shipped student was distilled from."""
     if name == "bench":
-        ms = [make_method(suite, "ar", model="teacher"), make_method(suite, "jacobi", model="teacher")]
-        ms += [make_method(suite, "early_exit", {"sigma": s}, "teacher") for s in (16, 12, 8, 4)]
-        ms.append(make_method(suite, "fastv", {"k": 2, "ratio": 0.5}, "teacher"))
-        if has_student(suite):     # the student rows double as the seed's Table 7 (exit points with consistency)
+        ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", model=teacher)]
+        ms += [make_method(suite, "early_exit", {"sigma": s}, teacher) for s in (16, 12, 8, 4)]
+        ms.append(make_method(suite, "fastv", {"k": 2, "ratio": 0.5}, teacher))
+        if has_student(suite) and teacher == "teacher":     # the student rows double as the seed's Table 7 (exit points with consistency)
             ms += [make_method(suite, "consistency")] + [make_method(suite, "ceed", {"sigma": s})
                                                          for s in (16, 12, 8, 4)]
         return ms

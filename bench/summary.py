@@ -14,7 +14,8 @@ DEFINITIONS = """Metric definitions:
 - policy latency: wall time of one whole act() call (observation encoding, prefill, decoding, detokenizing), after
   explicit warm-up calls (3 per worker and method); no call is dropped.
 - tok/s = action tokens per chunk / policy latency: mean, median, min and max over all calls.
-- speedup = mean tok/s of the method / mean tok/s of ar on the teacher, same machine, same run.
+- speedup = mean tok/s of the method / mean tok/s of ar on the teacher (or, without it, the run's first ar row), same
+  machine, same run.
 - Hz = actions per chunk / policy latency (mean over calls); loop Hz = environment steps / episode wall time.
 - iterations = forward passes after prefill per chunk (ar: n-1, the first token comes from the prefill logits;
   Jacobi: including the confirming pass).
@@ -56,6 +57,8 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
         rows.append(row)
     t = pd.DataFrame(rows)
     base = t[(t["decoder"] == "ar") & (t["model"] == "teacher")]
+    if base.empty:                      # a run without the default teacher: its first AR row is the reference
+        base = t[t["decoder"] == "ar"].head(1)
     t["speedup"] = t["tok_s_mean"] / (base["tok_s_mean"].iloc[0] if len(base) else np.nan)
     return t
 
@@ -66,7 +69,8 @@ def task_table(eps: pd.DataFrame) -> pd.DataFrame:
         k, n = int(e["success"].sum()), len(e)
         lo, hi = wilson(k, n)
         rows.append({"method": label, "task": task, "success": k / n, "success_lo": lo, "success_hi": hi,
-                     "episodes": n, "steps": e["steps"].mean(), "subgoals": e["subgoals"].mean()})
+                     "episodes": n, "steps": e["steps"].mean(), "subgoals": e["subgoals"].mean(),
+                     "wall_s": e["wall_s"].mean()})
     return pd.DataFrame(rows)
 
 
@@ -96,10 +100,16 @@ def task_markdown(tt: pd.DataFrame) -> str:
     hi = tt.pivot(index="task", columns="method", values="success_hi")
     cols = list(dict.fromkeys(tt["method"]))
     lines = ["| task | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    one = len(cols) == 1            # a single method: also its mean steps and wall time per episode
+    if one:
+        lines = [lines[0][:-1] + "| steps | subgoals | wall s/episode |", lines[1] + "---|---|---|"]
     for task in dict.fromkeys(tt["task"]):
-        lines.append(f"| {task} | " + " | ".join(
-            f"{100 * piv.loc[task, c]:.0f} [{100 * lo.loc[task, c]:.0f}, {100 * hi.loc[task, c]:.0f}]" for c in cols)
-            + " |")
+        row = f"| {task} | " + " | ".join(
+            f"{100 * piv.loc[task, c]:.0f} [{100 * lo.loc[task, c]:.0f}, {100 * hi.loc[task, c]:.0f}]" for c in cols) + " |"
+        if one:
+            r = tt[tt["task"] == task].iloc[0]
+            row += f" {r['steps']:.0f} | {r['subgoals']:.2f} | {r['wall_s']:.1f} |"
+        lines.append(row)
     return "\n".join(lines)
 
 

@@ -25,7 +25,14 @@ SUITE_DEFAULTS = {
     "metaworld": dict(obs_keys=("state", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=12,
                       steps=5000, batch=128, lr=1e-3, state_encoder="mlp"),
     "libero_long": dict(obs_keys=("image", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=16,
-                        steps=6000, batch=64, lr=5e-4),
+                        steps=5000, batch=64, lr=5e-4),
+}
+# Second, documented configs (--config NAME): what changes from the suite's default, and where the checkpoint goes.
+# libero_long/state: object-state perception tokens instead of the camera (issue 4's fallback when camera-only
+# perception cannot reach 50% success within the CPU training budget); the camera config stays the default.
+SUITE_CONFIGS = {
+    ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=3000, batch=128,
+                                   lr=1e-3, out="teacher_state"),
 }
 
 
@@ -79,6 +86,7 @@ def main(argv=None):
     ap.add_argument("--suite", required=True)
     ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
     ap.add_argument("--out", help="checkpoint folder (default models/checkpoints/<suite>/teacher)")
+    ap.add_argument("--config", help="a documented second config of the suite (see SUITE_CONFIGS), e.g. state")
     ap.add_argument("--steps", type=int)
     ap.add_argument("--batch", type=int)
     ap.add_argument("--lr", type=float)
@@ -104,6 +112,13 @@ def main(argv=None):
     if a.suite not in SUITE_DEFAULTS:
         raise SystemExit(f"no training defaults for suite {a.suite!r}; valid: {', '.join(SUITE_DEFAULTS)}")
     d = dict(SUITE_DEFAULTS[a.suite])
+    default_out = "teacher"
+    if a.config:
+        if (a.suite, a.config) not in SUITE_CONFIGS:
+            valid = [c for s, c in SUITE_CONFIGS if s == a.suite]
+            raise SystemExit(f"no config {a.config!r} for suite {a.suite!r}; valid: {', '.join(valid) or 'none'}")
+        d.update(SUITE_CONFIGS[(a.suite, a.config)])
+        default_out = d.pop("out")
     for k in ("steps", "batch", "lr"):
         if getattr(a, k) is not None:
             d[k] = getattr(a, k)
@@ -117,7 +132,7 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files
-    out = Path(a.out or f"models/checkpoints/{a.suite}/teacher")
+    out = Path(a.out or f"models/checkpoints/{a.suite}/{default_out}")
     state_path = Path(a.state or f"runs/train/{a.suite}_{out.name}.pt")
     torch.manual_seed(a.seed)
 
@@ -147,7 +162,8 @@ def main(argv=None):
         print(f"resumed from {state_path} at step {start}")
 
     def record(partial: bool) -> dict:
-        return {"kind": "teacher", "objective": "AR cross-entropy (behaviour cloning)", "data": str(data_path),
+        return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)",
+                "data": str(data_path),
                 "n_demos": len(demos), "val_demos": val_demos.tolist(), "seed": a.seed, "git_rev": git_rev(),
                 "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
                 "hyper": hyper, "history": history,
