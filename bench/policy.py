@@ -14,7 +14,7 @@ import torch
 
 from bench.metrics import action_l1, agreement, decode_metrics
 from decoders import get_decoder
-from models.data import to_prefix, tokens_to_actions
+from models.data import pad_features, to_prefix, tokens_to_actions
 
 
 class Policy(Protocol):
@@ -55,6 +55,9 @@ class TokenPolicy:
         batch = {"instruction": self._instr}
         for k in self.keys:
             batch[k] = np.asarray(obs[k])[None]
+        for k, width in (("state", self.model.cfg.state_dim), ("proprio", self.model.cfg.proprio_dim)):
+            if k in batch:
+                batch[k] = pad_features(batch[k], width)        # as in training (models/data.py)
         prefix = to_prefix(batch)
         opts = dict(self.options)
         if "seed" in opts:

@@ -30,7 +30,21 @@ def build_samples(demos: list[dict], chunk: int, instr_tok: InstructionTokenizer
             if k not in d["obs"]:
                 raise KeyError(f"demo {d.get('name', i)} has no observation {k!r}; it has {sorted(d['obs'])}")
             out[k].append(np.asarray(d["obs"][k]))
+    for k in ("state", "proprio"):          # per-task object states differ in length: zero-pad to the longest
+        if k in obs_keys:
+            width = max(v.shape[1] for v in out[k])
+            out[k] = [pad_features(v, width) for v in out[k]]
     return {k: (np.array(v) if k == "task" else np.concatenate(v)) for k, v in out.items()}
+
+
+def pad_features(x: np.ndarray, width: int) -> np.ndarray:
+    """Zero-pad the last axis to `width` (multi-task state vectors: each task lists its own objects)."""
+    x = np.asarray(x)
+    if x.shape[-1] > width:
+        raise ValueError(f"observation has {x.shape[-1]} features, the model takes at most {width}")
+    if x.shape[-1] == width:
+        return x
+    return np.concatenate([x, np.zeros((*x.shape[:-1], width - x.shape[-1]), dtype=x.dtype)], -1)
 
 
 def to_prefix(batch: dict, device="cpu") -> dict[str, torch.Tensor]:

@@ -52,3 +52,18 @@ def test_resume_refuses_other_settings_or_missing_state(demo_files, tmp_path):
     train.main(common)
     with pytest.raises(SystemExit, match="other settings"):
         train.main([*common, "--lr", "0.01", "--resume"])
+
+
+def test_state_vectors_of_different_tasks_are_zero_padded():
+    import numpy as np
+    from models.data import build_samples, pad_features
+    from models.tokenizers import InstructionTokenizer
+    demos = [{"instruction": "a", "task": "a", "actions": np.zeros((3, 2), np.float32),
+              "obs": {"state": np.ones((3, 4)), "proprio": np.ones((3, 2))}},
+             {"instruction": "b", "task": "b", "actions": np.zeros((2, 2), np.float32),
+              "obs": {"state": np.full((2, 6), 2.0), "proprio": np.ones((2, 2))}}]
+    s = build_samples(demos, 2, InstructionTokenizer(max_len=4))
+    assert s["state"].shape == (5, 6)
+    assert (s["state"][:3, 4:] == 0).all() and (s["state"][:3, :4] == 1).all() and (s["state"][3:] == 2).all()
+    with pytest.raises(ValueError, match="7 features, the model takes at most 6"):
+        pad_features(np.zeros((1, 7)), 6)
