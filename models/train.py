@@ -31,7 +31,7 @@ SUITE_DEFAULTS = {
 # libero_long/state: object-state perception tokens instead of the camera (issue 4's fallback when camera-only
 # perception cannot reach 50% success within the CPU training budget); the camera config stays the default.
 SUITE_CONFIGS = {
-    ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=3000, batch=128,
+    ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=4000, batch=128,
                                    lr=1e-3, out="teacher_state"),
 }
 

@@ -199,3 +199,28 @@ def test_expert_solves_one_initial_state(name):
         if terminated or truncated:
             break
     assert info["success"] and info["subgoals"] == task.n_subgoals, info
+
+
+def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):
+    import h5py
+    from suites.libero_long.env import upgrade_demo_file
+    name = "open_drawer_and_put_cube_in"
+    env = env_for(name)
+    obs, _ = env.reset(seed=SUITE.seed(name, "eval", 0))
+    layout = SUITE.task(name).meta["state_layout"]
+    n = len(SUITE.task(name).meta["objects"])
+    st = obs["state"]
+    joints = len(layout) - 2 * n                  # layout: n "pos,quat" entries, the joints, n "pos_minus_eef"
+    assert joints == 1 and st.shape == (10 * n + joints,)
+    pos = st[:7 * n].reshape(n, 7)[:, :3]
+    np.testing.assert_allclose(st[-3 * n:].reshape(n, 3), pos - obs["eef_pos"], atol=1e-6)
+    # a file written with the old layout (no eef-relative block) is upgraded in place to exactly what the env gives
+    path = tmp_path / "old.hdf5"
+    with h5py.File(path, "w") as f:
+        g = f.create_group("data/demo_0")
+        g.attrs["task"] = name
+        g.create_dataset("obs/state", data=st[None, :-3 * n])
+        g.create_dataset("obs/eef_pos", data=obs["eef_pos"][None])
+    assert upgrade_demo_file(path) == 1 and upgrade_demo_file(path) == 0
+    with h5py.File(path) as f:
+        np.testing.assert_allclose(f["data/demo_0/obs/state"][0], st, atol=1e-6)

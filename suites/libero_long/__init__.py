@@ -33,6 +33,7 @@ def make_suite() -> Suite:
     for spec in TASKS:
         layout = [f"{it.name}.pos[3],quat_wxyz[4]" for it in spec.items]
         layout += [f"{it.name}.joint" for it in spec.items if it.kind in ("cabinet", "box")]
+        layout += [f"{it.name}.pos_minus_eef[3]" for it in spec.items]
         tasks[spec.name] = Task(
             name=spec.name, instruction=spec.instruction, max_steps=spec.max_steps, n_subgoals=len(spec.goal),
             make_env=None, make_expert=partial(_make_expert, spec),

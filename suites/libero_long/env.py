@@ -136,7 +136,7 @@ class LiberoLongEnv(gym.Env):
         self._fixture_poses = (np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros((0, 4)))
         self._t = 0
         self._rng = np.random.default_rng()
-        n_state = 7 * len(self.items) + len(self.scene.art_qpos)
+        n_state = 10 * len(self.items) + len(self.scene.art_qpos)
         spaces = {"state": gym.spaces.Box(-np.inf, np.inf, (n_state,), np.float32),
                   "proprio": gym.spaces.Box(-np.inf, np.inf, (9,), np.float32),
                   "eef_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)}
@@ -202,12 +202,14 @@ class LiberoLongEnv(gym.Env):
 
     # ---- observations -------------------------------------------------------------------------------------------
     def state_vector(self) -> np.ndarray:
-        """[pos(3), quat wxyz(4)] per item in task order, then each articulated fixture's joint (see meta)."""
+        """[pos(3), quat wxyz(4)] per item in task order, each articulated fixture's joint, then each item's position
+        relative to the end effector (see meta["state_layout"])."""
         d = self._d
         parts = [np.concatenate([d.xpos[self.scene.body_ids[it.name]], d.xquat[self.scene.body_ids[it.name]]])
                  for it in self.items]
         parts.append(np.array([self.scene.joint(n) for n in self.scene.art_qpos]))
-        return np.concatenate(parts).astype(np.float32)
+        base = np.concatenate(parts).astype(np.float32)
+        return with_object_to_eef(base, np.asarray(self._raw["robot0_eef_pos"], np.float32), len(self.items))
 
     def _obs(self):
         r = self._raw
@@ -245,3 +247,44 @@ class LiberoLongEnv(gym.Env):
             _LIVE_RENDERERS.add(self._renderer)
         self._renderer.update_scene(self._scratch, camera=self._camera, scene_option=self._vopt)
         return self._renderer.render().copy()
+
+
+def with_object_to_eef(base: np.ndarray, eef: np.ndarray, n_items: int) -> np.ndarray:
+    """Append each item's position minus the end effector's (robosuite's `<obj>_to_robot0_eef_pos` features, what
+    low-dimensional BC policies are usually given) to `base` = [pos, quat] per item + joints; works on (..., D)."""
+    pos = base[..., :7 * n_items].reshape(*base.shape[:-1], n_items, 7)[..., :3]
+    rel = (pos - eef[..., None, :]).reshape(*base.shape[:-1], 3 * n_items)
+    return np.concatenate([base, rel.astype(base.dtype)], -1)
+
+
+def upgrade_demo_file(path) -> int:
+    """Bring a demo file collected before the eef-relative features existed up to the current state layout, in
+    place (`python -m suites.libero_long.env upgrade FILE...`); returns how many demos were changed."""
+    import h5py
+    from .tasks import TASKS
+    specs = {t.name: t for t in TASKS}
+    changed = 0
+    with h5py.File(path, "a") as f:
+        for name, g in f["data"].items():
+            task = g.attrs["task"]
+            task = task.decode() if isinstance(task, bytes) else str(task)
+            spec = specs[task]
+            n, j = len(spec.items), sum(it.kind in ("cabinet", "box") for it in spec.items)
+            st = g["obs/state"][()]
+            if st.shape[1] == 10 * n + j:
+                continue
+            if st.shape[1] != 7 * n + j:
+                raise ValueError(f"{path}:{name}: state has {st.shape[1]} columns, expected {7 * n + j} or {10 * n + j}")
+            new = with_object_to_eef(st, g["obs/eef_pos"][()].astype(st.dtype), n)
+            del g["obs/state"]
+            g["obs"].create_dataset("state", data=new)
+            changed += 1
+    return changed
+
+
+if __name__ == "__main__":
+    import sys
+    if len(sys.argv) < 3 or sys.argv[1] != "upgrade":
+        raise SystemExit("usage: python -m suites.libero_long.env upgrade FILE.hdf5 [FILE...]")
+    for p in sys.argv[2:]:
+        print(p, upgrade_demo_file(p), "demos upgraded")
