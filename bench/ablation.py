@@ -22,7 +22,7 @@ def ablation_rows(suite: str, run: Path, students: list[str]) -> pd.DataFrame:
         rec = json.loads((checkpoint_path(suite, s) / "config.json").read_text())["record"]
         name = Path(s).name
         hit = summary[(summary["model"] == s) | (summary["model"].map(lambda m: Path(str(m)).name) == name)]
-        hit = hit[hit["decoder"] == "jacobi"]
+        hit = hit[hit["decoder"].isin(["jacobi", "consistency"])]     # consistency = Jacobi on the student
         if hit.empty:
             raise KeyError(f"run {run} has no Jacobi row for student {s!r}; its methods: {summary['method'].tolist()}")
         r = hit.iloc[0]
