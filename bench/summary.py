@@ -157,6 +157,29 @@ def plots(out: Path, t: pd.DataFrame, decs: pd.DataFrame) -> list[Path]:
     return files
 
 
+def exit_point_markdown(t: pd.DataFrame) -> str | None:
+    """The seed's Table 7 layout: exit point (none = Jacobi to convergence) x {teacher, student}; None unless the
+    run holds every cell."""
+    def cell(model, sigma):
+        if sigma is None:
+            r = t[(t["model"] == model) & t["decoder"].isin(["jacobi", "consistency"])]
+        else:
+            r = t[(t["model"] == model) & t["decoder"].isin(["early_exit", "ceed"]) & (t["sigma"] == sigma)]
+        if r.empty:
+            return None
+        r = r.iloc[0]
+        return (f"{r['tok_s_mean']:.0f} | {r['speedup']:.2f}x | {r['iterations']:.2f} | "
+                f"{100 * r['success']:.1f} [{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}]")
+    lines = ["| exit point | teacher tok/s | speedup | iterations | success [95% CI] | student tok/s | speedup | "
+             "iterations | success [95% CI] |", "|---|---|---|---|---|---|---|---|---|"]
+    for sigma in (None, 16, 12, 8, 4):
+        a, b = cell("teacher", sigma), cell("student", sigma)
+        if a is None or b is None:
+            return None
+        lines.append(f"| {'none' if sigma is None else sigma} | {a} | {b} |")
+    return "\n".join(lines)
+
+
 def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = True) -> str:
     out = Path(out)
     meta = meta or json.loads((out / "meta.json").read_text())
@@ -169,6 +192,10 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
         f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)",
         to_markdown(t), "Success per task, % [95% CI]:", task_markdown(tt), DEFINITIONS, footer(meta["environment"], c.get("threads_per_worker"))])
     (out / "summary.md").write_text(text + "\n")
+    grid = exit_point_markdown(t)
+    if grid is not None:              # teacher and student at every exit point: also the seed's Table 7 layout
+        (out / "table7.md").write_text(f"## {c['suite']}: exit points x consistency training (the seed's Table 7)\n\n"
+                                       f"{grid}\n\n{DEFINITIONS}\n{footer(meta['environment'], c.get('threads_per_worker'))}\n")
     if with_plots:
         plots(out, t, decs)
     return text

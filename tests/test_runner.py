@@ -164,3 +164,14 @@ def test_every_table_label_parses_back_to_its_method():
         assert again.label == m.label and again.decoder == m.decoder and again.opts == m.opts
     p = parse_method("metaworld", "fastv(k=2,ratio=0.25)@/some/where/ckpt")
     assert p.opts == {"k": 2, "ratio": 0.25} and p.model == "/some/where/ckpt" and p.label == "fastv(k=2,ratio=0.25)@ckpt"
+
+
+def test_exit_point_grid_needs_every_cell():
+    from bench.summary import exit_point_markdown
+    rows = [{"model": m, "decoder": d, "sigma": s, "tok_s_mean": 100.0, "speedup": 1.0, "iterations": 5.0,
+             "success": 0.9, "success_lo": 0.8, "success_hi": 0.95}
+            for m, dj, de in (("teacher", "jacobi", "early_exit"), ("student", "consistency", "ceed"))
+            for d, s in [(dj, float("nan"))] + [(de, s) for s in (16, 12, 8, 4)]]
+    md = exit_point_markdown(pd.DataFrame(rows))
+    assert md is not None and md.count("\n") == 6 and "| none |" in md and "| 4 |" in md
+    assert exit_point_markdown(pd.DataFrame(rows[:-1])) is None        # student sigma=4 missing
