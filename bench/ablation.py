@@ -13,25 +13,26 @@ from pathlib import Path
 import pandas as pd
 
 from .methods import checkpoint_path
+from .summary import JACOBI_DECODERS, success_ci
 
 
-def ablation_rows(suite: str, run: Path, students: list[str]) -> pd.DataFrame:
-    summary = pd.read_csv(run / "summary.csv")
+def ablation_rows(suite: str, summary: pd.DataFrame, students: list[str]) -> pd.DataFrame:
+    """One row per student: its checkpoint record's settings and its Jacobi row of the run's `summary`."""
     rows = []
+    model_names = summary["model"].map(lambda m: Path(str(m)).name)
     for s in students:
         rec = json.loads((checkpoint_path(suite, s) / "config.json").read_text())["record"]
         name = Path(s).name
-        hit = summary[(summary["model"] == s) | (summary["model"].map(lambda m: Path(str(m)).name) == name)]
-        hit = hit[hit["decoder"].isin(["jacobi", "consistency"])]     # consistency = Jacobi on the student
+        hit = summary[(model_names == name) & summary["decoder"].isin(JACOBI_DECODERS)]
         if hit.empty:
-            raise KeyError(f"run {run} has no Jacobi row for student {s!r}; its methods: {summary['method'].tolist()}")
+            raise KeyError(f"the run has no Jacobi row for student {s!r}; its methods: {summary['method'].tolist()}")
         r = hit.iloc[0]
         vp = rec.get("val_jacobi_passes", {})
         rows.append({"student": name, "labels": rec.get("labels"), "w": rec.get("w"),
                      "consistency": rec.get("consistency"), "steps": rec.get("steps"),
                      "val passes teacher": vp.get("teacher"), "val passes student": vp.get("student"),
                      "iterations": r["iterations"], "fixed": r["fixed_tokens"], "speedup": r["speedup"],
-                     "success": 100 * r["success"], "lo": 100 * r["success_lo"], "hi": 100 * r["success_hi"],
+                     "success": r["success"], "success_lo": r["success_lo"], "success_hi": r["success_hi"],
                      "episodes": r["episodes"]})
     return pd.DataFrame(rows)
 
@@ -42,12 +43,12 @@ def to_markdown(t: pd.DataFrame, reference: pd.DataFrame) -> str:
     for _, r in t.iterrows():
         lines.append(f"| {r['student']} | {r['labels']} | {r['w']:g} | {'on' if r['consistency'] else 'off'} | "
                      f"{r['steps']} | {r['val passes teacher']:.2f} -> {r['val passes student']:.2f} | "
-                     f"{r['iterations']:.2f} | {r['fixed']:.2f} | {r['speedup']:.2f}x | "
-                     f"{r['success']:.1f} [{r['lo']:.1f}, {r['hi']:.1f}] | {r['episodes']} |")
+                     f"{r['iterations']:.2f} | {r['fixed']:.2f} | {r['speedup']:.2f}x | {success_ci(r)} | "
+                     f"{r['episodes']} |")
     lines += ["", "Reference rows of the same run:", ""]
     for _, r in reference.iterrows():
         lines.append(f"- {r['method']}: iterations {r['iterations']:.2f}, speedup {r['speedup']:.2f}x, success "
-                     f"{100 * r['success']:.1f} [{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}]")
+                     f"{success_ci(r)}")
     lines += ["", "val passes = mean Jacobi forward passes per chunk on the held-out demonstration observations (from the "
               "checkpoint record); iterations, fixed tokens, speedup (mean tok/s over ar@teacher's) and success come "
               "from the evaluation run's summary.csv."]
@@ -62,8 +63,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="markdown file (default <run>/ablation.md)")
     a = ap.parse_args(argv)
     run = Path(a.run)
-    t = ablation_rows(a.suite, run, a.students)
     summary = pd.read_csv(run / "summary.csv")
+    t = ablation_rows(a.suite, summary, a.students)
     md = to_markdown(t, summary[summary["model"] == "teacher"])
     out = Path(a.out or run / "ablation.md")
     out.write_text(md)

@@ -157,19 +157,26 @@ def plots(out: Path, t: pd.DataFrame, decs: pd.DataFrame) -> list[Path]:
     return files
 
 
+JACOBI_DECODERS = ("jacobi", "consistency")          # consistency = Jacobi to convergence on the student
+
+
+def success_ci(r) -> str:
+    """A summary row's success, % with its 95% interval."""
+    return f"{100 * r['success']:.1f} [{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}]"
+
+
 def exit_point_markdown(t: pd.DataFrame) -> str | None:
     """The seed's Table 7 layout: exit point (none = Jacobi to convergence) x {teacher, student}; None unless the
     run holds every cell."""
     def cell(model, sigma):
         if sigma is None:
-            r = t[(t["model"] == model) & t["decoder"].isin(["jacobi", "consistency"])]
+            r = t[(t["model"] == model) & t["decoder"].isin(JACOBI_DECODERS)]
         else:
             r = t[(t["model"] == model) & t["decoder"].isin(["early_exit", "ceed"]) & (t["sigma"] == sigma)]
         if r.empty:
             return None
         r = r.iloc[0]
-        return (f"{r['tok_s_mean']:.0f} | {r['speedup']:.2f}x | {r['iterations']:.2f} | "
-                f"{100 * r['success']:.1f} [{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}]")
+        return f"{r['tok_s_mean']:.0f} | {r['speedup']:.2f}x | {r['iterations']:.2f} | {success_ci(r)}"
     lines = ["| exit point | teacher tok/s | speedup | iterations | success [95% CI] | student tok/s | speedup | "
              "iterations | success [95% CI] |", "|---|---|---|---|---|---|---|---|---|"]
     for sigma in (None, 16, 12, 8, 4):
