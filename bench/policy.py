@@ -42,6 +42,7 @@ class TokenPolicy:
         self.keys = [k for k, on in (("state", model.cfg.state_dim), ("proprio", model.cfg.proprio_dim),
                                      ("image", model.cfg.image_size)) if on]
         self.last, self._instr, self._salt, self._calls = None, None, 0, 0
+        self._prev = np.zeros(model.cfg.action_dim, dtype=np.float32)   # the action executed before this call
 
     def reset(self, task, episode_seed: int = 0) -> None:
         self._instr = self.instr_tok.encode(task.instruction)[None]
@@ -49,6 +50,7 @@ class TokenPolicy:
         # and resumable whatever the worker or order.
         self._salt = zlib.crc32(f"{self.seed}/{task.name}/{episode_seed}".encode())
         self._calls = 0
+        self._prev[:] = 0.0
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         t0 = time.perf_counter()
@@ -58,6 +60,9 @@ class TokenPolicy:
         for k, width in (("state", self.model.cfg.state_dim), ("proprio", self.model.cfg.proprio_dim)):
             if k in batch:
                 batch[k] = pad_features(batch[k], width)        # as in training (models/data.py)
+        if self.model.cfg.prev_action:
+            # the runner executes whole chunks, so the previous action is the last one this policy returned
+            batch["prev_action"] = self._prev[None]
         prefix = to_prefix(batch)
         opts = dict(self.options)
         if "seed" in opts:
@@ -77,6 +82,7 @@ class TokenPolicy:
             self.last["agreement_ar"] = float(agreement(res.tokens, ar.tokens)[0])
             self.last["action_l1_ar"] = float(action_l1(actions[None], ar_actions)[0])
         self._calls += 1
+        self._prev = np.asarray(actions[-1], dtype=np.float32).copy()
         return actions
 
 

@@ -7,7 +7,7 @@ import torch
 
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 
-PREFIX_KEYS = ("state", "proprio", "image")
+PREFIX_KEYS = ("state", "proprio", "image", "prev_action")
 
 
 def chunk_actions(actions: np.ndarray, chunk: int) -> np.ndarray:
@@ -17,8 +17,15 @@ def chunk_actions(actions: np.ndarray, chunk: int) -> np.ndarray:
     return actions[idx]
 
 
+def previous_actions(actions: np.ndarray) -> np.ndarray:
+    """(T, A) -> (T, A): the action executed before each step (zeros before the first), the "prev_action" input."""
+    actions = np.asarray(actions, dtype=np.float32)
+    return np.concatenate([np.zeros_like(actions[:1]), actions[:-1]], 0)
+
+
 def build_samples(demos: list[dict], chunk: int, instr_tok: InstructionTokenizer, obs_keys=("state", "proprio")):
-    """-> dict of numpy arrays: instruction (N, L), one array per obs key, actions (N, chunk, A), demo (N,), task."""
+    """-> dict of numpy arrays: instruction (N, L), one array per obs key, actions (N, chunk, A), demo (N,), task.
+    The key "prev_action" is derived from the demo's actions (see previous_actions), not read from its observations."""
     out = {k: [] for k in ("instruction", "actions", "demo", "task", *obs_keys)}
     for i, d in enumerate(demos):
         T = len(d["actions"])
@@ -27,6 +34,9 @@ def build_samples(demos: list[dict], chunk: int, instr_tok: InstructionTokenizer
         out["demo"].append(np.full(T, i))
         out["task"] += [d["task"]] * T
         for k in obs_keys:
+            if k == "prev_action":
+                out[k].append(previous_actions(d["actions"]))
+                continue
             if k not in d["obs"]:
                 raise KeyError(f"demo {d.get('name', i)} has no observation {k!r}; it has {sorted(d['obs'])}")
             out[k].append(np.asarray(d["obs"][k]))

@@ -40,4 +40,6 @@ def random_prefix(cfg: ModelConfig, batch: int, seed: int = 0) -> dict[str, torc
                                      dtype=torch.uint8)
     if cfg.proprio_dim:
         pre["proprio"] = torch.randn(batch, cfg.proprio_dim, generator=g)
+    if cfg.prev_action:
+        pre["prev_action"] = torch.rand(batch, cfg.action_dim, generator=g) * 2 - 1
     return pre

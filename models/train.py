@@ -31,8 +31,10 @@ SUITE_DEFAULTS = {
 # libero_long/state: object-state perception tokens instead of the camera (issue 4's fallback when camera-only
 # perception cannot reach 50% success within the CPU training budget); the camera config stays the default.
 SUITE_CONFIGS = {
-    ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=4000, batch=128,
-                                   lr=1e-3, out="teacher_state"),
+    # It also feeds the previous action (see ModelConfig.prev_action): without it this config reached 0/100 after
+    # 4,000 steps (the scripted expert's phase is not in the observation; README, "LIBERO-Long-like teachers").
+    ("libero_long", "state"): dict(obs_keys=("state", "proprio", "prev_action"), state_encoder="mlp", steps=12000,
+                                   batch=128, lr=1e-3, out="teacher_state"),
 }
 
 
@@ -51,6 +53,7 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       instr_len=instr_len, dropout=dropout, suite=suite.name, state_encoder=state_encoder,
                       state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
                       proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
+                      prev_action="prev_action" in obs_keys,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0)
     model = TokenModel(cfg)
     with torch.no_grad():  # observation normalisation is part of the model (saved with the weights)
@@ -93,7 +96,8 @@ def main(argv=None):
     ap.add_argument("--d-model", type=int)
     ap.add_argument("--layers", type=int)
     ap.add_argument("--heads", type=int)
-    ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio")
+    ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio; "
+                                  "prev_action (with proprio) adds the action executed before the chunk")
     ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
                     help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
     ap.add_argument("--val-share", type=float, default=0.1)

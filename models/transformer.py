@@ -38,6 +38,9 @@ class ModelConfig:
     image_size: int = 0            # square RGB camera image; 0 = no camera
     patch: int = 8
     proprio_dim: int = 0
+    # the action executed just before this chunk joins the proprio token: a scripted expert's phase (waiting for the
+    # gripper, which way it was turning) is not in the current observation, but it is in what the robot just did
+    prev_action: bool = False
     suite: str = ""
 
     @property
@@ -153,8 +156,10 @@ class TokenModel(nn.Module):
             self.register_buffer("state_std", torch.ones(cfg.state_dim))
         if cfg.image_size:
             self.patch_in = nn.Linear(3 * cfg.patch * cfg.patch, d)
+        if cfg.prev_action and not cfg.proprio_dim:
+            raise ValueError("prev_action joins the proprio token; the model needs proprio_dim > 0")
         if cfg.proprio_dim:
-            self.proprio_in = nn.Linear(cfg.proprio_dim, d)
+            self.proprio_in = nn.Linear(cfg.proprio_dim + (cfg.action_dim if cfg.prev_action else 0), d)
             self.register_buffer("proprio_mean", torch.zeros(cfg.proprio_dim))
             self.register_buffer("proprio_std", torch.ones(cfg.proprio_dim))
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
@@ -265,6 +270,11 @@ class TokenModel(nn.Module):
             parts.append(self.patch_in(x.reshape(B, -1, p * p * 3)))
         if c.proprio_dim:
             pr = (prefix["proprio"].to(dt) - self.proprio_mean) / self.proprio_std
+            if c.prev_action:                                   # actions are already in [-1, 1]: not normalised
+                pa = prefix["prev_action"].to(dt)
+                if pa.shape[-1] != c.action_dim:
+                    raise ValueError(f"prev_action has {pa.shape[-1]} values, model expects {c.action_dim}")
+                pr = torch.cat([pr, pa], -1)
             parts.append(self.proprio_in(pr).unsqueeze(1))
         x = torch.cat(parts, 1)
         return x + self.pos_emb.weight[: x.shape[1]]

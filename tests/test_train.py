@@ -67,3 +67,47 @@ def test_state_vectors_of_different_tasks_are_zero_padded():
     assert (s["state"][:3, 4:] == 0).all() and (s["state"][:3, :4] == 1).all() and (s["state"][3:] == 2).all()
     with pytest.raises(ValueError, match="7 features, the model takes at most 6"):
         pad_features(np.zeros((1, 7)), 6)
+
+
+def test_prev_action_is_the_demo_action_one_step_earlier():
+    import numpy as np
+    from models.data import build_samples
+    from models.tokenizers import InstructionTokenizer
+    acts = np.arange(8, dtype=np.float32).reshape(4, 2)
+    demos = [{"instruction": "a", "task": "a", "actions": acts, "obs": {"proprio": np.ones((4, 3))}}] * 2
+    s = build_samples(demos, 2, InstructionTokenizer(max_len=4), ("proprio", "prev_action"))
+    assert s["prev_action"].shape == (8, 2)
+    for d in range(2):       # each demo starts from zeros: no action leaks across demo boundaries
+        assert (s["prev_action"][4 * d] == 0).all() and (s["prev_action"][4 * d + 1:4 * d + 4] == acts[:3]).all()
+
+
+def test_prev_action_model_uses_it_and_policy_feeds_its_last_action():
+    import numpy as np
+    import torch
+    from bench.policy import TokenPolicy
+    from models.synthetic import random_model, random_prefix
+    from models.tokenizers import ActionTokenizer, InstructionTokenizer
+    model = random_model("tiny", weight_std=0.2, prev_action=True)
+    pre = random_prefix(model.cfg, 4)
+    a = model.prefill(pre)[0]
+    b = model.prefill({**pre, "prev_action": -pre["prev_action"]})[0]
+    assert not torch.allclose(a, b)                      # the input reaches the logits
+    with pytest.raises(ValueError, match="prev_action has 3 values, model expects 7"):
+        model.prefill({**pre, "prev_action": pre["prev_action"][:, :3]})
+    with pytest.raises(ValueError, match="proprio_dim > 0"):
+        random_model("tiny", prev_action=True, proprio_dim=0)
+
+    seen = []
+    real = model.prefill
+    model.prefill = lambda prefix, *a, **k: (seen.append(prefix["prev_action"].clone()), real(prefix, *a, **k))[1]
+    atok = ActionTokenizer.fit(np.random.default_rng(0).uniform(-1, 1, (200, 7)), binary_dims=(6,))
+    policy = TokenPolicy(model, atok, InstructionTokenizer(max_len=model.cfg.instr_len), "ar")
+    task = type("T", (), {"name": "t", "instruction": "do it"})()
+    obs = {"state": np.zeros(model.cfg.state_dim, np.float32), "proprio": np.zeros(model.cfg.proprio_dim, np.float32)}
+    policy.reset(task)
+    first = policy.act(obs)
+    policy.act(obs)
+    policy.reset(task)
+    policy.act(obs)
+    assert (seen[0] == 0).all() and (seen[2] == 0).all()           # zeros after every reset
+    assert np.allclose(seen[1][0].numpy(), first[-1])              # then the last action of the previous chunk
