@@ -100,6 +100,8 @@ def main(argv=None):
                                   "prev_action (with proprio) adds the action executed before the chunk")
     ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
                     help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
+    ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
+                                   "normalisation (e.g. to continue on more demonstrations); the model config must match")
     ap.add_argument("--val-share", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
@@ -148,9 +150,12 @@ def main(argv=None):
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
     action_tok = ActionTokenizer.fit(data["actions"][train_idx].reshape(-1, data["actions"].shape[-1]),
                                      binary_dims=suite.binary_action_dims)
-    tokens = action_tokens(action_tok, data["actions"])
     model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
                        d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"))
+    init_record = None
+    if a.init:
+        action_tok, init_record = warm_start(model, a.init, a.suite)
+    tokens = action_tokens(action_tok, data["actions"])
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=d["lr"], weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"], pct_start=max(0.05, 2.0 / d["steps"]))
@@ -159,6 +164,8 @@ def main(argv=None):
           f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
           f"torch threads {torch.get_num_threads()}")
     hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    if a.init:
+        hyper["init"] = str(a.init)
     t0, history, start = time.time(), [], 0
     if a.resume:
         start, history, elapsed = load_train_state(state_path, model, opt, sched, g, hyper, a.seed)
@@ -171,6 +178,7 @@ def main(argv=None):
                 "n_demos": len(demos), "val_demos": val_demos.tolist(), "seed": a.seed, "git_rev": git_rev(),
                 "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
                 "hyper": hyper, "history": history,
+                **({"init_from": init_record} if init_record else {}),
                 **({"partial": f"step {history[-1]['step'] if history else 0} of {d['steps']}"} if partial else {})}
 
     bar = tqdm(range(start, d["steps"]), desc=f"train {a.suite}", mininterval=2, initial=start, total=d["steps"])
@@ -197,6 +205,23 @@ def main(argv=None):
     rec = record(partial=False)
     save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
     print(f"saved {out} after {rec['train_wall_s']} s")
+
+
+def warm_start(model, path, suite: str):
+    """Copy a checkpoint's weights and normalisation into `model` (built for this run's data); -> (its action
+    tokenizer, a short record of it). The tokenizer is kept so the weights keep meaning the same bins."""
+    from .checkpoint import load_checkpoint
+    init, atok, _, cfg = load_checkpoint(path, suite=suite)
+    want, have = model.cfg.to_dict(), init.cfg.to_dict()
+    diff = {k: (have[k], want[k]) for k in want if want[k] != have[k]}
+    if diff:
+        raise SystemExit(f"--init {path}: its model config differs from this run's: "
+                         + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items()))
+    model.load_state_dict(init.state_dict())
+    rec = cfg.get("record", {})
+    return atok, {"path": str(path), "git_rev": rec.get("git_rev"), "data": rec.get("data"),
+                  "steps": rec["history"][-1]["step"] if rec.get("history") else None,
+                  "partial": rec.get("partial")}
 
 
 def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):

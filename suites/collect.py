@@ -55,16 +55,23 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _run_episode(env, expert, seed: int, max_steps: int, post_success_steps: int):
-    """One expert rollout. Returns (success, success_step or None, obs list, actions, rewards)."""
+def _run_episode(env, expert, seed: int, max_steps: int, post_success_steps: int, noise=None):
+    """One expert rollout. Returns (success, success_step or None, obs list, actions, rewards).
+
+    `noise` (per-dimension standard deviations) is DART-style noise injection: the environment executes the expert's
+    action plus Gaussian noise, the demo records the expert's own action, so the data shows the expert correcting
+    from states slightly off its path -- the states a cloned policy drifts into. Seeded by the episode seed."""
     obs, _ = env.reset(seed=seed)
     expert.reset()
+    rng = np.random.default_rng([seed, 1]) if noise is not None else None
     obs_l, act_l, rew_l = [], [], []
     success_step = None
     for t in range(max_steps):
         a = np.asarray(expert.act(obs), dtype=np.float32)
         obs_l.append(obs)
         act_l.append(a)
+        if rng is not None:
+            a = np.clip(a + rng.normal(0.0, noise).astype(np.float32), -1.0, 1.0)
         obs, r, terminated, truncated, info = env.step(a)
         rew_l.append(float(r))
         if success_step is None and info.get("success", False):
@@ -116,7 +123,7 @@ def _write_stats(f: h5py.File, stats: dict) -> None:
     ds[:] = b
 
 
-def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int) -> h5py.File:
+def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None) -> h5py.File:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and overwrite:
         out.unlink()
@@ -132,6 +139,11 @@ def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int) -> 
             f.close()
             raise ValueError(f"{out} was collected with post_success_steps={old}; resume with the same value "
                              f"or use --overwrite")
+        old_noise = json.loads(data.attrs.get("action_noise", "null"))
+        if old_noise != (None if noise is None else list(noise)):
+            f.close()
+            raise ValueError(f"{out} was collected with action noise {old_noise}; resume with the same --noise "
+                             f"or use another --out")
         for name in _demo_names(data):   # drop demos whose writing was interrupted
             if not data[name].attrs.get("complete", False):
                 del data[name]
@@ -146,6 +158,7 @@ def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int) -> 
     data.attrs["suite"] = suite.name
     data.attrs["env_args"] = json.dumps({"env_name": suite.name, "type": "vla-decode-bench", "env_kwargs": {}})
     data.attrs["post_success_steps"] = post_success_steps
+    data.attrs["action_noise"] = json.dumps(None if noise is None else list(noise))   # DART std per action dim
     data.attrs["total"] = 0
     _write_stats(f, {})
     return f
@@ -209,19 +222,26 @@ def format_table(summary: dict) -> str:
 
 def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 50,
             out_path: str | os.PathLike | None = None, seed_offset: int = 0, max_attempts_factor: float = 3.0,
-            post_success_steps: int = 0, overwrite: bool = False, progress: bool = True) -> dict[str, Any]:
+            post_success_steps: int = 0, overwrite: bool = False, progress: bool = True,
+            noise: Iterable[float] | None = None) -> dict[str, Any]:
     """Collect up to n_demos successful expert demos per task; returns the per-task expert summary
-    ({task: {attempts, successes, rate, mean_steps, failed_seeds}}) and writes it to stats_path(out_path)."""
+    ({task: {attempts, successes, rate, mean_steps, failed_seeds}}) and writes it to stats_path(out_path).
+    `noise`: per-action-dimension std of DART noise injection (see _run_episode), or None."""
     from tqdm import tqdm
 
     suite = get_suite(suite_name)
+    if noise is not None:
+        noise = [float(x) for x in noise]
+        if len(noise) != suite.action_dim or min(noise) < 0:
+            raise ValueError(f"noise needs {suite.action_dim} non-negative stds (one per action dimension), "
+                             f"got {noise}")
     task_names = list(tasks) if tasks else list(suite.tasks)
     for t in task_names:
         suite.task(t)                       # KeyError listing valid names before any work
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
     max_attempts = int(np.ceil(max_attempts_factor * n_demos))
 
-    f = _open_output(out, suite, overwrite, post_success_steps)
+    f = _open_output(out, suite, overwrite, post_success_steps, noise)
     try:
         data = f["data"]
         stats = _read_stats(f)
@@ -246,7 +266,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                     episode = s["next_episode"]
                     seed = suite.seed(tname, "demo", episode)
                     ok, sstep, obs_l, act_l, rew_l = _run_episode(env, expert, seed, task.max_steps,
-                                                                  post_success_steps)
+                                                                  post_success_steps, noise)
                     s["attempts"] += 1
                     s["next_episode"] = episode + 1
                     if ok:
@@ -338,15 +358,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-attempts-factor", type=float, default=3.0, help="give up after factor*demos attempts")
     p.add_argument("--post-success-steps", type=int, default=0, help="extra steps kept after first success")
     p.add_argument("--overwrite", action="store_true", help="delete an existing output file instead of resuming")
+    p.add_argument("--noise", help="DART noise injection: comma-separated std per action dimension, added to the "
+                                   "executed action only (the demo records the expert's action)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    try:
+        noise = [float(x) for x in a.noise.split(",")] if a.noise else None
+    except ValueError:
+        p.error(f"--noise takes comma-separated numbers, got {a.noise!r}")
     tasks = [t.strip() for t in a.tasks.split(",") if t.strip()] or None
     out = a.out or f"data/{a.suite}_demos.hdf5"
     import time
     t0 = time.time()
     summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,
                       max_attempts_factor=a.max_attempts_factor, post_success_steps=a.post_success_steps,
-                      overwrite=a.overwrite, progress=not a.no_progress)
+                      overwrite=a.overwrite, progress=not a.no_progress, noise=noise)
     print(format_table(summary))
     print(f"wrote {out} and {stats_path(out)} in {time.time() - t0:.1f} s")
     short = [t for t, s in summary.items() if s["successes"] < a.demos]

@@ -126,3 +126,24 @@ def test_load_demos_reads_foreign_files(tmp_path):
     assert [d["name"] for d in demos] == ["demo_0", "demo_1", "demo_10"]
     assert demos[0]["task"] == "KITCHEN_SCENE3_turn_on_the_stove" and demos[0]["instruction"] == "turn on the stove"
     assert demos[0]["seed"] is None and demos[0]["obs"]["agentview_rgb"].shape == (5, 8, 8, 3)
+
+
+def test_noise_injection_perturbs_states_but_records_expert_actions(tmp_path):
+    suite = get_suite("metaworld")
+    collect("metaworld", ["reach"], 1, tmp_path / "clean.hdf5", progress=False)
+    noise = [0.3, 0.3, 0.3, 0.0]
+    collect("metaworld", ["reach"], 1, tmp_path / "dart.hdf5", progress=False, noise=noise)
+    clean, dart = load_demos(tmp_path / "clean.hdf5")[0], load_demos(tmp_path / "dart.hdf5")[0]
+    assert clean["seed"] == dart["seed"]
+    n = min(len(clean["actions"]), len(dart["actions"]))
+    assert not np.allclose(clean["obs"]["state"][1:n], dart["obs"]["state"][1:n])      # the noise was executed
+    expert = suite.task("reach").make_expert()        # Meta-World experts are Markov: a function of the observation
+    expert.reset()
+    relabel = np.array([expert.act({k: v[t] for k, v in dart["obs"].items()}) for t in range(len(dart["actions"]))])
+    assert np.allclose(relabel, dart["actions"], atol=1e-6)                                # labels are clean
+    with h5py.File(tmp_path / "dart.hdf5", "r") as f:
+        assert json.loads(f["data"].attrs["action_noise"]) == noise
+    with pytest.raises(ValueError, match="collected with action noise"):
+        collect("metaworld", ["reach"], 2, tmp_path / "dart.hdf5", progress=False)
+    with pytest.raises(ValueError, match="4 non-negative stds"):
+        collect("metaworld", ["reach"], 1, tmp_path / "bad.hdf5", progress=False, noise=[0.1, 0.1])

@@ -111,3 +111,18 @@ def test_prev_action_model_uses_it_and_policy_feeds_its_last_action():
     policy.act(obs)
     assert (seen[0] == 0).all() and (seen[2] == 0).all()           # zeros after every reset
     assert np.allclose(seen[1][0].numpy(), first[-1])              # then the last action of the previous chunk
+
+
+def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_files, tmp_path):
+    common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "0"]
+    train.main([*common, "--out", str(tmp_path / "a")])
+    train.main([*common, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a"), "--lr", "1e-9",
+                "--data", demo_files.split(",")[0]])                 # other data: the tokenizer is not refitted
+    ca = json.loads((tmp_path / "a" / "config.json").read_text())
+    cb = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert ca["action_tokenizer"] == cb["action_tokenizer"]
+    assert cb["record"]["init_from"]["path"] == str(tmp_path / "a") and cb["record"]["init_from"]["steps"] == 6
+    wa, wb = weights(tmp_path / "a"), weights(tmp_path / "b")
+    assert all((wa[k] - wb[k]).abs().max() < 1e-3 for k in wa)        # started from a's weights (lr ~ 0)
+    with pytest.raises(SystemExit, match="d_model 32 there vs 16 here"):
+        train.main([*common, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "a"), "--d-model", "16"])
