@@ -98,6 +98,8 @@ def main(argv=None):
     ap.add_argument("--heads", type=int)
     ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio; "
                                   "prev_action (with proprio) adds the action executed before the chunk")
+    ap.add_argument("--prev-action-dropout", type=float,
+                    help="share of training samples whose prev_action input is zeroed (default 0)")
     ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
                     help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
@@ -135,6 +137,10 @@ def main(argv=None):
         d["obs_keys"] = tuple(a.obs.split(","))
     if a.state_encoder:
         d["state_encoder"] = a.state_encoder
+    if a.prev_action_dropout is not None:
+        if not 0 <= a.prev_action_dropout < 1:
+            raise SystemExit(f"--prev-action-dropout must be in [0, 1), got {a.prev_action_dropout}")
+        d["prev_action_dropout"] = a.prev_action_dropout
     if a.threads:
         torch.set_num_threads(a.threads)
     data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files
@@ -184,8 +190,14 @@ def main(argv=None):
     bar = tqdm(range(start, d["steps"]), desc=f"train {a.suite}", mininterval=2, initial=start, total=d["steps"])
     for step in bar:
         b = train_idx[torch.randint(len(train_idx), (d["batch"],), generator=g).numpy()]
-        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}),
-                                     tokens[b])
+        batch = {k: data[k][b] for k in data if k not in ("task", "demo")}
+        if d.get("prev_action_dropout") and "prev_action" in batch:
+            # zero the previous action of some samples (zeros = "not known", as at an episode's start), so the
+            # policy cannot lean on it alone: without this it copies a near-zero previous action back into the
+            # episode-start action and stalls (measured on the LIBERO-Long-like object-state teacher)
+            drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
+            batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
+        logits = model.forward_train(to_prefix(batch), tokens[b])
         loss = F.cross_entropy(logits.flatten(0, 1), tokens[b].flatten())
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -293,7 +293,8 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     summary = {t: v for t, v in _summary(stats).items() if t in task_names}
     full = _summary(stats)
     stats_path(out).write_text(json.dumps({"suite": suite_name, "hdf5": str(out), "n_demos": n_demos,
-                                           "post_success_steps": post_success_steps, "tasks": full}, indent=2))
+                                           "post_success_steps": post_success_steps, "action_noise": noise,
+                                           "tasks": full}, indent=2))
     return summary
 
 

@@ -126,3 +126,13 @@ def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_f
     assert all((wa[k] - wb[k]).abs().max() < 1e-3 for k in wa)        # started from a's weights (lr ~ 0)
     with pytest.raises(SystemExit, match="d_model 32 there vs 16 here"):
         train.main([*common, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "a"), "--d-model", "16"])
+
+
+def test_prev_action_config_trains_and_dropout_is_range_checked(demo_files, tmp_path):
+    common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "0", "--obs",
+              "state,proprio,prev_action"]
+    train.main([*common, "--out", str(tmp_path / "m"), "--prev-action-dropout", "0.5"])
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert cfg["model"]["prev_action"] and cfg["record"]["hyper"]["prev_action_dropout"] == 0.5
+    with pytest.raises(SystemExit, match=r"must be in \[0, 1\)"):
+        train.main([*common, "--out", str(tmp_path / "n"), "--prev-action-dropout", "1"])
