@@ -32,7 +32,8 @@ SUITE_DEFAULTS = {
 # perception cannot reach 50% success within the CPU training budget); the camera config stays the default.
 SUITE_CONFIGS = {
     # It also feeds the previous action (see ModelConfig.prev_action): without it this config reached 0/100 after
-    # 4,000 steps (the scripted expert's phase is not in the observation; README, "LIBERO-Long-like teachers").
+    # 4,000 steps (the scripted expert's phase is not in the observation). With it, DART demonstrations and
+    # prev-action dropout it still fails; README, "Reference figures", has the measurements and exact commands.
     ("libero_long", "state"): dict(obs_keys=("state", "proprio", "prev_action"), state_encoder="mlp", steps=12000,
                                    batch=128, lr=1e-3, out="teacher_state"),
 }
@@ -233,7 +234,8 @@ def warm_start(model, path, suite: str):
     rec = cfg.get("record", {})
     return atok, {"path": str(path), "git_rev": rec.get("git_rev"), "data": rec.get("data"),
                   "steps": rec["history"][-1]["step"] if rec.get("history") else None,
-                  "partial": rec.get("partial")}
+                  "hyper": rec.get("hyper"), "partial": rec.get("partial"),
+                  **({"init_from": rec["init_from"]} if rec.get("init_from") else {})}   # the whole chain
 
 
 def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):

@@ -124,6 +124,9 @@ def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_f
     assert cb["record"]["init_from"]["path"] == str(tmp_path / "a") and cb["record"]["init_from"]["steps"] == 6
     wa, wb = weights(tmp_path / "a"), weights(tmp_path / "b")
     assert all((wa[k] - wb[k]).abs().max() < 1e-3 for k in wa)        # started from a's weights (lr ~ 0)
+    train.main([*common, "--out", str(tmp_path / "d"), "--init", str(tmp_path / "b")])
+    chain = json.loads((tmp_path / "d" / "config.json").read_text())["record"]["init_from"]
+    assert chain["path"] == str(tmp_path / "b") and chain["init_from"]["path"] == str(tmp_path / "a")
     with pytest.raises(SystemExit, match="d_model 32 there vs 16 here"):
         train.main([*common, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "a"), "--d-model", "16"])
 
