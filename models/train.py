@@ -31,10 +31,10 @@ SUITE_DEFAULTS = {
 # libero_long/state: object-state perception tokens instead of the camera (issue 4's fallback when camera-only
 # perception cannot reach 50% success within the CPU training budget); the camera config stays the default.
 SUITE_CONFIGS = {
-    # It also feeds the previous action (see ModelConfig.prev_action): without it this config reached 0/100 after
-    # 4,000 steps (the scripted expert's phase is not in the observation). With it, DART demonstrations and
-    # prev-action dropout it still fails; README, "Reference figures", has the measurements and exact commands.
-    ("libero_long", "state"): dict(obs_keys=("state", "proprio", "prev_action"), state_encoder="mlp", steps=12000,
+    # Object state + proprio, trained on the Markov expert's clean and DART demonstrations (README, "Reference
+    # figures"). The earlier generator expert hid its phase from the observation; the previous-action input
+    # (ModelConfig.prev_action, `--obs state,proprio,prev_action`) was tried against that and is kept as an option.
+    ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=10000,
                                    batch=128, lr=1e-3, out="teacher_state"),
 }
 

@@ -123,7 +123,8 @@ def _write_stats(f: h5py.File, stats: dict) -> None:
     ds[:] = b
 
 
-def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None) -> h5py.File:
+def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
+                 images: bool = True) -> h5py.File:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and overwrite:
         out.unlink()
@@ -144,6 +145,11 @@ def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noi
             f.close()
             raise ValueError(f"{out} was collected with action noise {old_noise}; resume with the same --noise "
                              f"or use another --out")
+        old_images = bool(data.attrs.get("images", True))
+        if old_images != images:
+            f.close()
+            raise ValueError(f"{out} was collected {'with' if old_images else 'without'} camera images; resume "
+                             f"{'without --no-images' if old_images else 'with --no-images'} or use another --out")
         for name in _demo_names(data):   # drop demos whose writing was interrupted
             if not data[name].attrs.get("complete", False):
                 del data[name]
@@ -159,6 +165,7 @@ def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noi
     data.attrs["env_args"] = json.dumps({"env_name": suite.name, "type": "vla-decode-bench", "env_kwargs": {}})
     data.attrs["post_success_steps"] = post_success_steps
     data.attrs["action_noise"] = json.dumps(None if noise is None else list(noise))   # DART std per action dim
+    data.attrs["images"] = images       # False: --no-images, low-dim observations only
     data.attrs["total"] = 0
     _write_stats(f, {})
     return f
@@ -223,10 +230,12 @@ def format_table(summary: dict) -> str:
 def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 50,
             out_path: str | os.PathLike | None = None, seed_offset: int = 0, max_attempts_factor: float = 3.0,
             post_success_steps: int = 0, overwrite: bool = False, progress: bool = True,
-            noise: Iterable[float] | None = None) -> dict[str, Any]:
+            noise: Iterable[float] | None = None, images: bool = True) -> dict[str, Any]:
     """Collect up to n_demos successful expert demos per task; returns the per-task expert summary
     ({task: {attempts, successes, rate, mean_steps, failed_seeds}}) and writes it to stats_path(out_path).
-    `noise`: per-action-dimension std of DART noise injection (see _run_episode), or None."""
+    `noise`: per-action-dimension std of DART noise injection (see _run_episode), or None.
+    `images=False` builds the envs without a camera (about twice as fast on robosuite: no frame rendered per step),
+    for policies on object state; the file records it and resumes only the same way."""
     from tqdm import tqdm
 
     suite = get_suite(suite_name)
@@ -235,13 +244,15 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
         if len(noise) != suite.action_dim or min(noise) < 0:
             raise ValueError(f"noise needs {suite.action_dim} non-negative stds (one per action dimension), "
                              f"got {noise}")
+    if not images and not suite.has_image:
+        raise ValueError(f"suite {suite_name!r} has no camera images; drop --no-images")
     task_names = list(tasks) if tasks else list(suite.tasks)
     for t in task_names:
         suite.task(t)                       # KeyError listing valid names before any work
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
     max_attempts = int(np.ceil(max_attempts_factor * n_demos))
 
-    f = _open_output(out, suite, overwrite, post_success_steps, noise)
+    f = _open_output(out, suite, overwrite, post_success_steps, noise, images)
     try:
         data = f["data"]
         stats = _read_stats(f)
@@ -260,7 +271,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
             s = stats.setdefault(tname, _new_stats(seed_offset))
             if have[tname] >= n_demos or s["attempts"] >= max_attempts:
                 continue
-            env, expert = task.make_env(), task.make_expert()
+            env, expert = (task.make_env() if images else task.make_env(use_image=False)), task.make_expert()
             try:
                 while have[tname] < n_demos and s["attempts"] < max_attempts:
                     episode = s["next_episode"]
@@ -361,6 +372,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overwrite", action="store_true", help="delete an existing output file instead of resuming")
     p.add_argument("--noise", help="DART noise injection: comma-separated std per action dimension, added to the "
                                    "executed action only (the demo records the expert's action)")
+    p.add_argument("--no-images", action="store_true",
+                   help="no camera observations (object-state policies; roughly halves robosuite collection time)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -373,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,
                       max_attempts_factor=a.max_attempts_factor, post_success_steps=a.post_success_steps,
-                      overwrite=a.overwrite, progress=not a.no_progress, noise=noise)
+                      overwrite=a.overwrite, progress=not a.no_progress, noise=noise,
+                      images=not a.no_images)
     print(format_table(summary))
     print(f"wrote {out} and {stats_path(out)} in {time.time() - t0:.1f} s")
     short = [t for t, s in summary.items() if s["successes"] < a.demos]

@@ -1,4 +1,5 @@
-"""LIBERO-Long-like suite: contract, determinism, predicates, lazy images, one expert episode per task (~1.5 min)."""
+"""LIBERO-Long-like suite: contract, determinism, predicates, lazy images, one expert episode per task (checked
+Markov on the way), re-grasp after a drop (~1.5 min)."""
 from __future__ import annotations
 
 import os
@@ -194,11 +195,35 @@ def test_expert_solves_one_initial_state(name):
     expert = task.make_expert()
     obs, info = env.reset(options={"init_state": 0})
     expert.reset()
-    for _ in range(task.max_steps):
-        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+    fresh = task.make_expert()
+    for t in range(task.max_steps):
+        a = expert.act(obs)
+        if t % 7 == 0:      # Markov: an expert that has seen nothing before acts the same on this observation
+            fresh.reset()
+            np.testing.assert_allclose(fresh.act(obs), a, atol=1e-9, err_msg=f"step {t}")
+        obs, _, terminated, truncated, info = env.step(a)
         if terminated or truncated:
             break
     assert info["success"] and info["subgoals"] == task.n_subgoals, info
+
+
+def test_expert_regrasps_a_dropped_object():
+    """Knock the expert off its path (open the gripper mid-carry): being Markov, it picks the object up again."""
+    name = "cube_and_lemon_on_plate"
+    task, env = SUITE.task(name), env_for(name)
+    expert = task.make_expert()
+    obs, info = env.reset(options={"init_state": 1})
+    expert.reset()
+    dropped = 0
+    for _ in range(task.max_steps):
+        a = expert.act(obs)
+        if expert.phase == "carry:travel" and dropped < 10:
+            a = np.r_[np.zeros(6), -1.0]            # let go for 10 steps
+            dropped += 1
+        obs, _, terminated, truncated, info = env.step(a)
+        if terminated or truncated:
+            break
+    assert dropped == 10 and info["success"], (dropped, info)
 
 
 def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):
@@ -224,3 +249,17 @@ def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):
     assert upgrade_demo_file(path) == 1 and upgrade_demo_file(path) == 0
     with h5py.File(path) as f:
         np.testing.assert_allclose(f["data/demo_0/obs/state"][0], st, atol=1e-6)
+
+
+def test_collect_without_images_records_low_dim_only(tmp_path):
+    import h5py
+    from suites.collect import collect, load_demos
+    name, out = "put_cube_in_drawer_and_close", tmp_path / "d.hdf5"
+    summary = collect("libero_long", [name], 1, out, progress=False, images=False)
+    assert summary[name]["successes"] == 1
+    demo = load_demos(out)[0]
+    assert "image" not in demo["obs"] and {"state", "proprio"} <= set(demo["obs"])
+    with h5py.File(out, "r") as f:
+        assert not f["data"].attrs["images"]
+    with pytest.raises(ValueError, match="without camera images"):
+        collect("libero_long", [name], 2, out, progress=False)

@@ -147,3 +147,5 @@ def test_noise_injection_perturbs_states_but_records_expert_actions(tmp_path):
         collect("metaworld", ["reach"], 2, tmp_path / "dart.hdf5", progress=False)
     with pytest.raises(ValueError, match="4 non-negative stds"):
         collect("metaworld", ["reach"], 1, tmp_path / "bad.hdf5", progress=False, noise=[0.1, 0.1])
+    with pytest.raises(ValueError, match="no camera images"):
+        collect("metaworld", ["reach"], 1, tmp_path / "bad.hdf5", progress=False, images=False)

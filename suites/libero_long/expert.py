@@ -1,9 +1,19 @@
-"""Scripted expert: waypoint planner on privileged state ("state" + "proprio"), one generator per skill.
+"""Scripted expert: a waypoint planner on privileged state ("state" + "proprio") that is Markov in its observation.
 
-Skills: pick (approach above, descend, close, lift, carry, lower, release, retreat), pull / push a drawer by hooking
-its handle bar with the closed gripper, slide a box lid by pushing its knob. Position control is proportional on the
+Every action is a function of the current observation alone: which skill of the task's plan is under way is read from
+the scene (a pick is done once its object rests at its destination, a drawer skill once the joint is where it should
+be), and so is the phase within a skill (the gripper's finger gap and the object's place relative to the hand tell
+approach, grasp, carry and release apart). There are no counters and no plan decided once and remembered, so a policy
+that sees the same observation can, in principle, reproduce the expert exactly — the property Meta-World's scripted
+policies have and that the first, generator-based version of this expert lacked (its grasp yaw was chosen once from
+clearance to neighbours and its gripper waited a fixed number of steps: behaviour cloning learnt neither, see
+results/libero_long/probes/README.md). A Markov expert also re-grasps when an object slips, without special cases.
+
+Skills: pick (approach above, descend, close, lift, carry, lower, release), pull / push a drawer by hooking its handle
+bar with the closed gripper, slide a box lid by pushing its knob. Position control is proportional on the
 end-effector error (the OSC goal is clipped to 0.05 m/step and lags, so a P-gain ~10/m saturates only far away);
-orientation is held pointing down, with the yaw turned to the object's for grasps.
+orientation is held pointing down, with the yaw turned to the object's for grasps (the smallest turn among the
+object's symmetric grasp yaws that keeps clear of tall neighbours).
 """
 from __future__ import annotations
 
@@ -15,15 +25,19 @@ from .scene import TABLE_TOP
 
 KP, KR = 12.0, 2.0
 Z_CARRY = TABLE_TOP + 0.25
+Z_APPROACH = Z_CARRY - 0.04     # travel height above an object to grasp
 DOWN = Rotation.from_euler("x", np.pi)
 GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0
-# where to hold each kind, above its AABB centre (tall milk cartons are held a little high)
-GRASP_DZ = {"milk": 0.02}
+GAP_OPEN = 0.074                # finger gap (m) above which the gripper counts as open (fully open: 0.080)
+# where to hold each kind, above its AABB centre (tall milk cartons are held high: the palm meets the carton top 0.035 m above the grip site)
+GRASP_DZ = {"milk": 0.04}
 # grasp yaws equivalent for the object (fingers close along the hand's y axis); the lemon is only graspable across
 YAW_SYMMETRY = {"cube": np.pi / 2, "milk": np.pi / 2, "can": np.pi / 2, "lemon": np.pi, "bread": np.pi / 2}
 HAND_HALF = (0.045, 0.12)     # Panda hand footprint (x, y in the hand frame), from 0.026 m above the grip site up
 FINGER_HALF = (0.02, 0.06)    # open fingers' footprint, reaching 0.02 m below the grip site
 FIXTURE_RADIUS = {"bin": 0.09, "cabinet": 0.1, "box": 0.075}
+# finger gap when closed on each kind (measured: robot0_gripper_qpos[0] - [1] while carrying)
+GRIP_WIDTH = {"cube": 0.0406, "can": 0.0497, "milk": 0.0396, "lemon": 0.0353, "bread": 0.0452}
 
 
 def _base_kind(kind: str) -> str:
@@ -45,30 +59,67 @@ class ScriptedExpert:
 
     # ---- Expert protocol ----------------------------------------------------------------------------------------
     def reset(self):
-        self._gen = self._run()
+        """Nothing to forget (the expert keeps no state between steps); kept for the Expert protocol."""
         self.yaw = 0.0
         self.obs = None
+        self.phase = None
 
     def act(self, obs) -> np.ndarray:
         self.obs = obs
-        try:
-            return next(self._gen)
-        except StopIteration:
+        skill = self.current_skill()
+        if skill is None:
+            self.phase = "done"
+            self.yaw = self.hand_yaw()
             return self._action(self.eef, GRIP_OPEN)
+        return getattr(self, "act_" + skill[0])(*skill[1:])
+
+    def current_skill(self):
+        """The first skill of the plan not yet done, judged on the scene. Opening a container counts as done once
+        the pick that needed it has its object inside, so a drawer closed afterwards does not send the expert back."""
+        plan = self.spec.plan
+        for i, skill in enumerate(plan):
+            nxt = plan[i + 1] if i + 1 < len(plan) else None
+            if skill[0] == "pick":
+                done = self.placed(skill[1], skill[2])
+            elif skill[0] == "pull":
+                done = self.joint(skill[1]) >= O.DRAWER["travel"] - 0.01
+            elif skill[0] == "push":
+                done = self.joint(skill[1]) <= 0.006
+            elif skill[0] == "slide":
+                done = self.joint(skill[1]) >= O.LIDBOX["travel"] - 0.02
+            else:
+                raise ValueError(f"unknown skill {skill[0]!r}")
+            if not done and skill[0] in ("pull", "slide") and nxt is not None and nxt[0] == "pick":
+                done = nxt[2][1] == skill[1] and self.placed(nxt[1], nxt[2])
+            if not done:
+                return skill
+        return None
 
     # ---- state access -------------------------------------------------------------------------------------------
     @property
     def eef(self):
         return np.asarray(self.obs["proprio"][:3], dtype=np.float64)
 
+    @property
+    def gap(self):
+        p = self.obs["proprio"]
+        return float(p[7] - p[8])
+
     def pos(self, name):
         i = 7 * self.index[name]
         return np.asarray(self.obs["state"][i:i + 3], dtype=np.float64)
 
-    def obj_yaw(self, name):
+    def quat(self, name):
         i = 7 * self.index[name] + 3
         w, x, y, z = self.obs["state"][i:i + 4]
-        return float(Rotation.from_quat([x, y, z, w]).as_euler("xyz")[2])
+        return Rotation.from_quat([x, y, z, w])
+
+    def obj_yaw(self, name):
+        return float(self.quat(name).as_euler("xyz")[2])
+
+    def hand_yaw(self):
+        q = self.obs["proprio"][3:7]                  # xyzw
+        return float((Rotation.from_quat(q) * DOWN.inv()).as_euler("xyz")[2])
 
     def joint(self, name):
         return float(self.obs["state"][self.art_index[name]])
@@ -94,55 +145,33 @@ class ScriptedExpert:
         q = self.obs["proprio"][3:7]
         return float(np.linalg.norm((Rotation.from_euler("z", self.yaw) * DOWN * Rotation.from_quat(q).inv()).as_rotvec()))
 
-    def move(self, target_fn, grip, tol=0.01, max_steps=80, until=None, rot_tol=None):
-        for _ in range(max_steps):
-            t = np.asarray(target_fn())
-            reached = np.linalg.norm(t - self.eef) < tol and (rot_tol is None or self.rot_error() < rot_tol)
-            if reached or (until is not None and until()):
-                return
-            yield self._action(t, grip)
+    def approach(self, target, grip, z_travel, yaw, xy_tol=0.015, rot_tol=None, phase="approach"):
+        """Reach `target` from above: straight up to `z_travel` when low and not over it, across at that height,
+        then down once over it (and turned to `yaw` within `rot_tol`). The hand keeps its yaw while rising."""
+        target = np.asarray(target, dtype=np.float64)
+        d = np.linalg.norm(target[:2] - self.eef[:2])
+        low = self.eef[2] < z_travel - 0.03
+        self.yaw = yaw
+        if low and d < 2 * xy_tol or (not low and d < xy_tol and (rot_tol is None or self.rot_error() < rot_tol)):
+            self.phase = phase + ":descend"
+            return self._action(target, grip)
+        if low:
+            self.phase = phase + ":rise"
+            self.yaw = self.hand_yaw()
+            return self._action([self.eef[0], self.eef[1], z_travel], grip)
+        self.phase = phase + ":travel"
+        return self._action([target[0], target[1], z_travel], grip)
 
-    def wait(self, grip, n, target=None):
-        t = self.eef.copy() if target is None else np.asarray(target)
-        for _ in range(n):
-            yield self._action(t, grip)
-
-    def up(self, grip, z=Z_CARRY):
-        start = self.eef.copy()
-        yield from self.move(lambda: np.array([start[0], start[1], z]), grip, tol=0.02)
-
-    # ---- skills -------------------------------------------------------------------------------------------------
-    def _run(self):
-        yield from self.wait(GRIP_OPEN, 1)
-        for skill in self.spec.plan:
-            yield from getattr(self, "skill_" + skill[0])(*skill[1:])
-        while True:
-            yield self._action(self.eef, GRIP_OPEN)
-
+    # ---- pick and place -----------------------------------------------------------------------------------------
     def grasp_offset(self, name):
         lo, hi = self.extent(name)
         return (lo + hi) / 2 + GRASP_DZ.get(_base_kind(self.kind[name]), 0.0)
 
-    def skill_pick(self, obj, dest):
-        if self.eef[2] < Z_CARRY - 0.05:
-            yield from self.up(GRIP_OPEN)
-        gz = self.grasp_offset(obj)
-        self.yaw = self.grasp_yaw(obj, gz)
-        # turn the hand at carry height (clear of tall neighbours), then descend straight down
-        yield from self.move(lambda: np.r_[self.pos(obj)[:2], Z_CARRY - 0.04], GRIP_OPEN, tol=0.015, rot_tol=0.08)
-        yield from self.move(lambda: self.pos(obj) + [0, 0, gz], GRIP_OPEN, tol=0.006, max_steps=50)
-        yield from self.wait(GRIP_CLOSE, 10)
-        yield from self.up(GRIP_CLOSE)
-        release = self.release_point(obj, dest, gz)
-        yield from self.move(lambda: np.array([*release()[:2], Z_CARRY]), GRIP_CLOSE, tol=0.015, max_steps=100)
-        yield from self.move(release, GRIP_CLOSE, tol=0.008, max_steps=50)
-        yield from self.wait(GRIP_OPEN, 8, target=release())
-        self.yaw = 0.0
-        yield from self.up(GRIP_OPEN)
-
-    def grasp_yaw(self, obj, gz):
+    def grasp_yaw(self, obj):
         """Among the object's symmetric grasp yaws, the one whose hand footprint keeps the most clearance from
-        neighbours tall enough to reach the hand (the hand is ~0.2 m wide across the fingers)."""
+        neighbours tall enough to reach the hand (the hand is ~0.2 m wide across the fingers); beyond 3 cm of
+        clearance the smallest turn. Recomputed every step from the scene, so it stays a function of the observation."""
+        gz = self.grasp_offset(obj)
         base = _wrap(self.obj_yaw(obj), YAW_SYMMETRY[_base_kind(self.kind[obj])])
         cands = [base + k * np.pi / 2 for k in (-1, 0, 1)]
         cands = [c for c in cands if abs(c) <= np.pi / 2 + 1e-6
@@ -171,6 +200,61 @@ class ScriptedExpert:
 
         scores = [(min(clearance(c), 0.03), -abs(c), c) for c in cands]   # beyond 3 cm prefer the smallest turn
         return max(scores)[2]
+
+    def width(self, obj):
+        return GRIP_WIDTH[_base_kind(self.kind[obj])]
+
+    def near_hand(self, obj, xy=0.02, z=0.03):
+        d = self.pos(obj) + [0, 0, self.grasp_offset(obj)] - self.eef
+        return np.linalg.norm(d[:2]) < xy and abs(d[2]) < z
+
+    def held(self, obj):
+        """Closed on `obj`: the object sits between the fingers and the gap has stopped at its width."""
+        return self.near_hand(obj) and self.width(obj) - 0.012 < self.gap < self.width(obj) + 0.004
+
+    def placed(self, obj, dest):
+        """`obj` at its destination and let go (the scene-side predicates, read from the observation)."""
+        if self.near_hand(obj, 0.03, 0.04) and self.gap < self.width(obj) + 0.008:
+            return False
+        mode, target, _ = dest
+        p = self.pos(obj)
+        if mode == "on":
+            lo_o, _ = self.extent(obj)
+            _, hi_s = self.extent(target)
+            reach = O.PLATE_RADIUS if self.kind[target] == "plate" else O.KIND_EXTENT[_base_kind(self.kind[target])][2]
+            gap = (p[2] + lo_o) - (self.pos(target)[2] + hi_s)
+            return bool(np.all(np.abs(p[:2] - self.pos(target)[:2]) < reach)) and abs(gap) <= 0.015
+        kind = self.kind[target]
+        if kind == "bin":
+            centre, half, R = self.pos(target), np.array(O.BIN_SIZE) / 2 - [0.01, 0.01, 0.005], self.quat(target)
+        elif kind == "box":
+            centre, half, R = self.pos(target), np.array(O.LIDBOX["outer"]) - [O.LIDBOX["wall"]] * 3, self.quat(target)
+        elif kind == "cabinet":
+            centre, half, R = self.drawer_frame(target), np.array(O.DRAWER["box"]) - 0.006, Rotation.identity()
+        else:
+            raise ValueError(f"cannot put things in {target!r} ({kind})")
+        d = R.inv().apply(p - centre)
+        return bool(np.all(np.abs(d[:2]) < half[:2])) and -half[2] - 0.01 <= d[2] <= half[2] + 0.02
+
+    def act_pick(self, obj, dest):
+        gz = self.grasp_offset(obj)
+        r = self.release_point(obj, dest, gz)()
+        target_obj = r - [0, 0, gz]
+        p = self.pos(obj)
+        # at the release point (object there, hand over it): open and hold still until the object is let go
+        if (np.linalg.norm(p[:2] - target_obj[:2]) < 0.015 and target_obj[2] - 0.05 < p[2] < target_obj[2] + 0.006
+                and np.linalg.norm(self.eef[:2] - r[:2]) < 0.03):
+            self.phase, self.yaw = "release", self.hand_yaw()
+            return self._action(r, GRIP_OPEN)
+        if self.held(obj):
+            return self.approach(r, GRIP_CLOSE, Z_CARRY, self.hand_yaw(), phase="carry")
+        g = p + [0, 0, gz]
+        at_grasp = np.linalg.norm(self.eef - g) < 0.008
+        closing = (self.near_hand(obj, 0.015, 0.02) and self.width(obj) - 0.012 < self.gap < GAP_OPEN)
+        if at_grasp or closing:
+            self.phase, self.yaw = "grasp", self.hand_yaw()
+            return self._action(g, GRIP_CLOSE)
+        return self.approach(g, GRIP_OPEN, Z_APPROACH, self.grasp_yaw(obj), rot_tol=0.08, phase="reach")
 
     def release_point(self, obj, dest, gz):
         mode, target, (dx, dy) = dest
@@ -210,48 +294,40 @@ class ScriptedExpert:
         front = self.pos(cab)[0] - O.DRAWER["cab"][0]
         return np.array([(inner_back + front) / 2, d[1], d[2] + O.DRAWER["box"][2]])
 
-    def skill_pull(self, cab):
-        if self.eef[2] < Z_CARRY - 0.05:
-            yield from self.up(GRIP_CLOSE)
-        gap = O.DRAWER["handle_gap"]
-        hook = lambda: self.handle(cab) + [0.006 + gap / 2, 0, 0]
-        yield from self.move(lambda: hook() + [0, 0, 0.12], GRIP_CLOSE, tol=0.015)
-        yield from self.move(hook, GRIP_CLOSE, tol=0.008, max_steps=50)
-        goal = O.DRAWER["travel"] - 0.005
-        start = hook()
-        yield from self.move(lambda: start - [O.DRAWER["travel"] + 0.02, 0, 0], GRIP_CLOSE, tol=0.005, max_steps=80,
-                             until=lambda: self.joint(cab) >= goal)
-        yield from self.up(GRIP_OPEN)
+    def act_pull(self, cab):
+        bar = self.handle(cab)
+        e = self.eef
+        # hooked: the closed fingers are between the handle bar and the drawer front
+        if (bar[0] + 0.004 < e[0] < bar[0] + 0.006 + O.DRAWER["handle_gap"] and abs(e[1] - bar[1]) < 0.03
+                and abs(e[2] - bar[2]) < 0.015):
+            self.phase, self.yaw = "pull", 0.0
+            return self._action(bar + [-0.1, 0, 0], GRIP_CLOSE)
+        hook = bar + [0.006 + O.DRAWER["handle_gap"] / 2, 0, 0]
+        return self.approach(hook, GRIP_CLOSE, hook[2] + 0.12, 0.0, phase="hook")
 
-    def skill_push(self, cab):
-        if self.eef[2] < Z_CARRY - 0.05:
-            yield from self.up(GRIP_CLOSE)
-        front = lambda: self.handle(cab) - [0.006 + 0.035, 0, 0]
-        yield from self.move(lambda: front() + [0, 0, 0.12], GRIP_CLOSE, tol=0.015)
-        yield from self.move(front, GRIP_CLOSE, tol=0.008, max_steps=50)
-        closed_face = self.handle(cab)[0] + self.joint(cab) - 0.006
-        y, z = self.eef[1], self.handle(cab)[2]
-        yield from self.move(lambda: np.array([closed_face - 0.005, y, z]), GRIP_CLOSE, tol=0.004, max_steps=80,
-                             until=lambda: self.joint(cab) <= 0.003)
-        back = self.eef - [0.05, 0, 0]
-        yield from self.move(lambda: back, GRIP_CLOSE, tol=0.02, max_steps=20)
-        yield from self.up(GRIP_OPEN)
+    def act_push(self, cab):
+        bar = self.handle(cab)
+        e = self.eef
+        closed_face = bar[0] + self.joint(cab) - 0.006     # where the hand is once the drawer is shut
+        # in front of the handle bar, at its height: push towards the closed position
+        if bar[0] - 0.06 < e[0] < bar[0] - 0.002 and abs(e[1] - bar[1]) < 0.04 and abs(e[2] - bar[2]) < 0.015:
+            self.phase, self.yaw = "push", 0.0
+            return self._action([closed_face - 0.005, bar[1], bar[2]], GRIP_CLOSE)
+        front = bar - [0.006 + 0.035, 0, 0]
+        return self.approach(front, GRIP_CLOSE, front[2] + 0.12, 0.0, phase="front")
 
-    # ---- sliding lid --------------------------------------------------------------------------------------------
     def knob(self, box):
         ox, oy, oz = O.LIDBOX["outer"]
         k, lt = O.LIDBOX["knob"], 0.005
         lid = self.pos(box) + np.array([0, self.joint(box), oz + 0.001 + lt + k])
         return lid + np.array([0, -oy + 0.03, -k + lt + O.KNOB_HALF_H])
 
-    def skill_slide(self, box):
-        if self.eef[2] < Z_CARRY - 0.05:
-            yield from self.up(GRIP_CLOSE)
-        behind = lambda: self.knob(box) + [0, -0.012 - 0.03, 0.004]
-        yield from self.move(lambda: behind() + [0, 0, 0.10], GRIP_CLOSE, tol=0.015)
-        yield from self.move(behind, GRIP_CLOSE, tol=0.008, max_steps=50)
-        start = behind()
-        goal = O.LIDBOX["travel"] - 0.015
-        yield from self.move(lambda: start + [0, O.LIDBOX["travel"] + 0.01, 0], GRIP_CLOSE, tol=0.005, max_steps=80,
-                             until=lambda: self.joint(box) >= goal)
-        yield from self.up(GRIP_OPEN)
+    def act_slide(self, box):
+        k = self.knob(box)
+        e = self.eef
+        behind = k + [0, -0.012 - 0.03, 0.004]
+        # behind the knob (robot's -y side), at its height: push the lid along +y
+        if k[1] - 0.06 < e[1] < k[1] - 0.012 and abs(e[0] - k[0]) < 0.02 and abs(e[2] - behind[2]) < 0.015:
+            self.phase, self.yaw = "slide", 0.0
+            return self._action([k[0], k[1] + 0.1, behind[2]], GRIP_CLOSE)
+        return self.approach(behind, GRIP_CLOSE, behind[2] + 0.10, 0.0, phase="knob")
