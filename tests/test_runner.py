@@ -84,24 +84,24 @@ def test_same_episodes_for_every_method(tiny_ckpt, tmp_path):
 def test_resume_after_interrupt_gives_same_episode_set(tiny_ckpt, tmp_path):
     out = tmp_path / "resumed"
     args = [sys.executable, "-m", "bench.run", "--suite", "metaworld", "--decoder", "ar", "--model", str(tiny_ckpt),
-            "--tasks", "reach,push", "--episodes", "3", "--workers", "1", "--no-plots", "--out", str(out)]
+            "--tasks", "reach,push", "--episodes", "8", "--workers", "1", "--no-plots", "--out", str(out)]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / "episodes.jsonl"
     deadline = time.time() + 120
-    while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 2):
+    while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 1):
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=60)
     partial = pd.read_parquet(out / "episodes.parquet")      # a valid partial run
-    assert 2 <= len(partial) < 6
+    assert 1 <= len(partial) < 16          # 16 episodes leave the interrupt a wide margin
     assert json.loads((out / "meta.json").read_text())["status"] == "interrupted"
-    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "8",
                 "--out", str(out)]) == 2                       # refuses to overwrite without --resume
-    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "8",
                 "--out", str(out), "--resume"]) == 0
     full = pd.read_parquet(out / "episodes.parquet")
     ref = tmp_path / "straight"
-    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "8",
                 "--out", str(ref)]) == 0
     straight = pd.read_parquet(ref / "episodes.parquet")
     key = ["task", "episode", "seed", "steps", "success"]
