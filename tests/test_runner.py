@@ -84,24 +84,27 @@ def test_same_episodes_for_every_method(tiny_ckpt, tmp_path):
 def test_resume_after_interrupt_gives_same_episode_set(tiny_ckpt, tmp_path):
     out = tmp_path / "resumed"
     args = [sys.executable, "-m", "bench.run", "--suite", "metaworld", "--decoder", "ar", "--model", str(tiny_ckpt),
-            "--tasks", "reach,push", "--episodes", "8", "--workers", "1", "--no-plots", "--out", str(out)]
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            "--tasks", "reach,push", "--episodes", "3", "--workers", "1", "--no-plots", "--out", str(out)]
+    # SIGINT back to its default in the child: a shell's background job (`cmd &`) ignores it, and Python keeps an
+    # inherited SIG_IGN, so without this the run would never see the interrupt when the tests are launched that way
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     journal = out / "episodes.jsonl"
     deadline = time.time() + 120
-    while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 1):
+    while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 2):
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=60)
     partial = pd.read_parquet(out / "episodes.parquet")      # a valid partial run
-    assert 1 <= len(partial) < 16          # 16 episodes leave the interrupt a wide margin
+    assert 2 <= len(partial) < 6
     assert json.loads((out / "meta.json").read_text())["status"] == "interrupted"
-    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "8",
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
                 "--out", str(out)]) == 2                       # refuses to overwrite without --resume
-    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "8",
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
                 "--out", str(out), "--resume"]) == 0
     full = pd.read_parquet(out / "episodes.parquet")
     ref = tmp_path / "straight"
-    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "8",
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach,push", "--episodes", "3",
                 "--out", str(ref)]) == 0
     straight = pd.read_parquet(ref / "episodes.parquet")
     key = ["task", "episode", "seed", "steps", "success"]
