@@ -19,7 +19,7 @@ for name in s.tasks:
         while step < t.max_steps and not done:
             for a in pol.act(obs):
                 e = ex.act(obs); err = np.abs(a - e); big = err.max() > 0.5
-                ph = ex.phase.split(":")[0] + ":" + (ex.phase.split(":")[1] if ":" in ex.phase else "")
+                ph = ex.phase if ":" in ex.phase else ex.phase + ":"     # skill:step, e.g. reach:travel
                 by_phase[ph][0] += int(big); by_phase[ph][1] += 1; dims += err > 0.5; total += 1
                 if big and not seen_first:
                     first[ph] += 1; seen_first = True
