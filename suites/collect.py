@@ -83,7 +83,7 @@ def _run_episode(env, expert, seed: int, max_steps: int, post_success_steps: int
     return success_step is not None, success_step, obs_l, act_l, rew_l
 
 
-def _write_demo(data: h5py.Group, name: str, obs_l, act_l, rew_l, attrs: dict) -> int:
+def write_demo(data: h5py.Group, name: str, obs_l, act_l, rew_l, attrs: dict) -> int:
     g = data.create_group(name)
     og = g.create_group("obs")
     for key in obs_l[0]:
@@ -103,7 +103,7 @@ def _write_demo(data: h5py.Group, name: str, obs_l, act_l, rew_l, attrs: dict) -
     return len(act_l)
 
 
-def _demo_names(data: h5py.Group) -> list[str]:
+def demo_names(data: h5py.Group) -> list[str]:
     names = [k for k in data.keys() if k.startswith("demo_")]
     return sorted(names, key=lambda k: int(k.split("_", 1)[1]) if k.split("_", 1)[1].isdigit() else 1 << 62)
 
@@ -123,7 +123,7 @@ def _write_stats(f: h5py.File, stats: dict) -> None:
     ds[:] = b
 
 
-def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
+def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
                  images: bool = True) -> h5py.File:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and overwrite:
@@ -150,7 +150,7 @@ def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noi
             f.close()
             raise ValueError(f"{out} was collected {'with' if old_images else 'without'} camera images; resume "
                              f"{'without --no-images' if old_images else 'with --no-images'} or use another --out")
-        for name in _demo_names(data):   # drop demos whose writing was interrupted
+        for name in demo_names(data):   # drop demos whose writing was interrupted
             if not data[name].attrs.get("complete", False):
                 del data[name]
         return f
@@ -171,9 +171,9 @@ def _open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noi
     return f
 
 
-def _finalize(f: h5py.File, stats: dict) -> None:
+def finalize(f: h5py.File, stats: dict) -> None:
     data = f["data"]
-    names = _demo_names(data)
+    names = demo_names(data)
     data.attrs["total"] = int(sum(int(data[n].attrs["num_samples"]) for n in names))
     if "mask" in f:
         del f["mask"]
@@ -252,11 +252,11 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
     max_attempts = int(np.ceil(max_attempts_factor * n_demos))
 
-    f = _open_output(out, suite, overwrite, post_success_steps, noise, images)
+    f = open_output(out, suite, overwrite, post_success_steps, noise, images)
     try:
         data = f["data"]
         stats = _read_stats(f)
-        names = _demo_names(data)
+        names = demo_names(data)
         next_idx = (max(int(n.split("_")[1]) for n in names) + 1) if names else 0
         have = {t: 0 for t in task_names}
         for n in names:
@@ -281,7 +281,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                     s["attempts"] += 1
                     s["next_episode"] = episode + 1
                     if ok:
-                        _write_demo(data, f"demo_{next_idx}", obs_l, act_l, rew_l,
+                        write_demo(data, f"demo_{next_idx}", obs_l, act_l, rew_l,
                                     {"task": tname, "instruction": task.instruction, "seed": seed,
                                      "episode": episode, "success": True, "success_step": sstep})
                         next_idx += 1
@@ -297,7 +297,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
             finally:
                 env.close()
         bar.close()
-        _finalize(f, stats)
+        finalize(f, stats)
     finally:
         f.close()
 
@@ -338,7 +338,7 @@ def load_demos(path: str | os.PathLike | list, tasks: Iterable[str] | None = Non
                 pass
         if not default_instr:
             default_instr = default_task.replace("_", " ")
-        for name in _demo_names(data):
+        for name in demo_names(data):
             g = data[name]
             if "complete" in g.attrs and not g.attrs["complete"]:
                 continue
