@@ -142,10 +142,53 @@ def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: st
     return summary
 
 
+def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
+    """Copy a demonstration or DAgger file with every action replaced by the suite's (Markov) expert's action on
+    that step's observation -- how earlier files follow an expert change without being collected again. The
+    source file is left as it is; `dst` records where its labels came from (data attrs "relabelled_from")."""
+    import shutil
+
+    import h5py
+    from tqdm import tqdm
+
+    from suites import get_suite
+    from suites.collect import demo_names
+
+    src_p, dst_p = Path(src), Path(dst)
+    if not src_p.is_file():
+        raise FileNotFoundError(f"no file {src_p} to relabel")
+    if src_p.resolve() == dst_p.resolve():
+        raise ValueError("relabel writes a new file; give an --out other than the source")
+    suite = get_suite(suite_name)
+    tmp = dst_p.with_suffix(".partial.hdf5")
+    shutil.copyfile(src_p, tmp)
+    changed = total = 0
+    with h5py.File(tmp, "a") as f:
+        data = f["data"]
+        if f.attrs.get("suite") != suite.name:
+            raise ValueError(f"{src_p} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}")
+        experts = {}
+        for n in tqdm(demo_names(data), disable=not progress, mininterval=2.0, desc=f"relabel {src_p.name}"):
+            g = data[n]
+            task = str(g.attrs["task"])
+            ex = experts.setdefault(task, suite.task(task).make_expert())
+            ex.reset()
+            obs = {k: g["obs"][k][()] for k in g["obs"].keys() if k != "image"}
+            old = g["actions"][()]
+            new = np.stack([np.asarray(ex.act({k: v[t] for k, v in obs.items()}), np.float32)
+                            for t in range(len(old))])
+            changed += int((np.abs(new - old).max(1) > 1e-6).sum())
+            total += len(old)
+            g["actions"][...] = new
+        data.attrs["relabelled_from"] = json.dumps({"file": str(src_p), "steps": total, "changed": changed})
+    tmp.replace(dst_p)
+    return {"src": str(src_p), "dst": str(dst_p), "steps": total, "changed_share": changed / max(total, 1)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", required=True)
-    p.add_argument("--model", required=True, help="checkpoint name shipped for the suite (e.g. teacher_state) or folder")
+    p.add_argument("--model", help="checkpoint name shipped for the suite (e.g. teacher_state) or folder")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task")
     p.add_argument("--beta", type=float, default=0.25, help="chance the expert drives a chunk instead of the policy")
     p.add_argument("--seed-offset", type=int, default=2000, help="first demo-split episode index")
@@ -153,7 +196,18 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="output HDF5 (resumed if it exists)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--relabel", metavar="SRC", help="instead of collecting, write --out as a copy of SRC (a demo or "
+                                                    "DAgger file) relabelled by the current expert")
     a = p.parse_args(argv)
+    if a.relabel:
+        try:
+            print(json.dumps(relabel(a.suite, a.relabel, a.out, not a.no_progress)))
+        except (KeyError, ValueError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        return 0
+    if not a.model:
+        p.error("--model is required unless --relabel")
     import torch
     torch.set_num_threads(1)
     try:

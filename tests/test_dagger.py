@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("robosuite")
 
-from bench.dagger import dagger, drive_episode
+from bench.dagger import dagger, drive_episode, relabel
 from suites.collect import load_demos
 from suites.libero_long import make_suite
 
@@ -71,6 +71,14 @@ def test_file_loads_as_demos_resumes_and_refuses_another_run(tmp_path):
     assert len(demos[0]["actions"]) == len(demos[0]["obs"]["state"])
     again = dagger("libero_long", "teacher_state", 1, 0.5, str(out), 2000, [TASK], progress=False)
     assert again["tasks"][TASK]["episodes"] == 1                 # nothing collected twice
+    # the expert is Markov, so relabelling a file it labelled changes nothing, and the source stays as it was
+    r = relabel("libero_long", str(out), str(tmp_path / "re.hdf5"), progress=False)
+    assert r["steps"] == len(demos[0]["actions"]) and r["changed_share"] == 0.0
+    np.testing.assert_array_equal(load_demos(tmp_path / "re.hdf5")[0]["actions"], demos[0]["actions"])
+    with pytest.raises(ValueError, match="other than the source"):
+        relabel("libero_long", str(out), str(out), progress=False)
+    with pytest.raises(FileNotFoundError):
+        relabel("libero_long", str(tmp_path / "none.hdf5"), str(tmp_path / "z.hdf5"), progress=False)
     with pytest.raises(ValueError, match="another DAgger run"):
         dagger("libero_long", "teacher_state", 1, 0.25, str(out), 2000, [TASK], progress=False)
     with pytest.raises(ValueError, match="beta"):

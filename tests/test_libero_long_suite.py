@@ -226,6 +226,33 @@ def test_expert_regrasps_a_dropped_object():
     assert dropped == 10 and info["success"], (dropped, info)
 
 
+def test_reach_action_is_continuous_in_the_hand_position():
+    """The grasp approach is a funnel (expert.funnel): sweeping the hand 0.5 mm at a time from beside the object and
+    low, up over it and back down, the expert's action never jumps -- unlike a travel / descend / rise switch, whose
+    sideways action went from 0 to full speed at the switch (what behaviour cloning could not follow)."""
+    name = "cube_and_lemon_on_plate"
+    task, env = SUITE.task(name), env_for(name)
+    obs, _ = env.reset(options={"init_state": 0})
+    ex = task.make_expert()
+    ex.act(obs)
+    assert ex.phase.startswith("reach")
+    from scipy.spatial.transform import Rotation
+    from suites.libero_long.expert import DOWN
+    g = ex.pos("red_cube") + [0, 0, ex.grasp_offset("red_cube")]
+    quat = (Rotation.from_euler("z", ex.grasp_yaw("red_cube")) * DOWN).as_quat()     # hand already turned (xyzw)
+    path = [g + [0.08 - 0.0005 * i, 0.0, 0.01 + 0.00075 * i] for i in range(160)]    # from beside-and-low to above
+    top = path[-1]
+    path += [top + [0.0, 0.0, -0.0005 * i] for i in range(1, 200)]                   # then down to 2 cm above
+    acts, phases = [], set()
+    for p in path:
+        o = {"state": obs["state"], "proprio": np.r_[p, quat, 0.04, -0.04].astype(np.float32)}   # fingers open
+        acts.append(ex.act(o))
+        phases.add(ex.phase)
+    jumps = np.abs(np.diff(np.array(acts), axis=0)).max()
+    assert {"reach:rise", "reach:descend"} <= phases, phases
+    assert jumps < 0.1, jumps
+
+
 def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):
     import h5py
     from suites.libero_long.env import upgrade_demo_file

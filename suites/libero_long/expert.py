@@ -35,6 +35,8 @@ GRASP_DZ = {"milk": 0.04}
 YAW_SYMMETRY = {"cube": np.pi / 2, "milk": np.pi / 2, "can": np.pi / 2, "lemon": np.pi, "bread": np.pi / 2}
 HAND_HALF = (0.045, 0.12)     # Panda hand footprint (x, y in the hand frame), from 0.026 m above the grip site up
 FINGER_HALF = (0.02, 0.06)    # open fingers' footprint, reaching 0.02 m below the grip site
+FUNNEL_SLOPE, FUNNEL_ROT, FUNNEL_FADE = 3.0, 0.3, 0.03   # reach funnel (see funnel()): m per m, m per rad, m
+YAW_CLEARANCE = 0.0           # clearance (m) beyond which the grasp yaw is the smallest turn (was 0.03: see README)
 FIXTURE_RADIUS = {"bin": 0.09, "cabinet": 0.1, "box": 0.075}
 # finger gap when closed on each kind (measured: robot0_gripper_qpos[0] - [1] while carrying)
 GRIP_WIDTH = {"cube": 0.0406, "can": 0.0497, "milk": 0.0396, "lemon": 0.0353, "bread": 0.0452}
@@ -162,6 +164,24 @@ class ScriptedExpert:
         self.phase = phase + ":travel"
         return self._action([target[0], target[1], z_travel], grip)
 
+    def funnel(self, target, grip, z_travel, yaw, xy_tol=0.015, rot_tol=0.08, phase="reach"):
+        """Reach `target` from above inside a funnel: the hand may go no lower than the target's height plus
+        FUNNEL_SLOPE times its horizontal distance beyond `xy_tol` (plus a margin while its yaw is off by more than
+        `rot_tol`), capped at `z_travel`; it moves across and down at once inside the funnel. Below the funnel it
+        rises, its sideways motion faded out over FUNNEL_FADE below the funnel wall so it does not sweep the
+        neighbours. Unlike approach()'s travel / descend / rise switch, the action is a continuous function of the
+        hand's position, so a cloned policy slightly off the expert's path gets labels that agree with its
+        neighbours' (the switch is where the cloned policies went back and forth, README)."""
+        target = np.asarray(target, dtype=np.float64)
+        self.yaw = yaw
+        d = float(np.linalg.norm(target[:2] - self.eef[:2]))
+        floor = min(z_travel, target[2] + FUNNEL_SLOPE * max(0.0, d - xy_tol)
+                    + FUNNEL_ROT * max(0.0, self.rot_error() - rot_tol))
+        w = float(np.clip((self.eef[2] - floor + FUNNEL_FADE) / FUNNEL_FADE, 0.0, 1.0))
+        goal = np.array([*(self.eef[:2] + w * (target[:2] - self.eef[:2])), floor])
+        self.phase = phase + (":rise" if w < 1 else ":travel" if floor >= z_travel else ":descend")
+        return self._action(goal, grip)
+
     # ---- pick and place -----------------------------------------------------------------------------------------
     def grasp_offset(self, name):
         lo, hi = self.extent(name)
@@ -198,7 +218,7 @@ class ScriptedExpert:
                         worst = min(worst, max(local[0] - half[0], local[1] - half[1]) - r)
             return worst
 
-        scores = [(min(clearance(c), 0.03), -abs(c), c) for c in cands]   # beyond 3 cm prefer the smallest turn
+        scores = [(min(clearance(c), YAW_CLEARANCE), -abs(c), c) for c in cands]   # beyond it prefer the smallest turn
         return max(scores)[2]
 
     def width(self, obj):
@@ -254,7 +274,7 @@ class ScriptedExpert:
         if at_grasp or closing:
             self.phase, self.yaw = "grasp", self.hand_yaw()
             return self._action(g, GRIP_CLOSE)
-        return self.approach(g, GRIP_OPEN, Z_APPROACH, self.grasp_yaw(obj), rot_tol=0.08, phase="reach")
+        return self.funnel(g, GRIP_OPEN, Z_APPROACH, self.grasp_yaw(obj), phase="reach")
 
     def release_point(self, obj, dest, gz):
         mode, target, (dx, dy) = dest
