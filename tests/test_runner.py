@@ -83,12 +83,15 @@ def test_same_episodes_for_every_method(tiny_ckpt, tmp_path):
 
 def test_resume_after_interrupt_gives_same_episode_set(tiny_ckpt, tmp_path):
     out = tmp_path / "resumed"
-    args = [sys.executable, "-m", "bench.run", "--suite", "metaworld", "--decoder", "ar", "--model", str(tiny_ckpt),
+    # SIGINT back to Python's KeyboardInterrupt handler in the child: a shell's background job (`cmd &`) ignores it,
+    # and Python keeps an inherited SIG_IGN, so without this the run would never see the interrupt when the tests are
+    # launched that way. Done in the child's own code, not with Popen(preexec_fn=...): that forces a full fork() of
+    # this test process (large by now: MuJoCo renderers, torch), which failed with ENOMEM on a clean-clone CI run.
+    start = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             "sys.argv[0] = 'bench.run'; runpy.run_module('bench.run', run_name='__main__', alter_sys=True)")
+    args = [sys.executable, "-c", start, "--suite", "metaworld", "--decoder", "ar", "--model", str(tiny_ckpt),
             "--tasks", "reach,push", "--episodes", "3", "--workers", "1", "--no-plots", "--out", str(out)]
-    # SIGINT back to its default in the child: a shell's background job (`cmd &`) ignores it, and Python keeps an
-    # inherited SIG_IGN, so without this the run would never see the interrupt when the tests are launched that way
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / "episodes.jsonl"
     deadline = time.time() + 120
     while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 2):
