@@ -28,7 +28,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
-BIG_ERROR = 0.5          # as in scripts/label_closed_loop.py: an action off its label by more than this on a dimension
+BIG_ERROR = 0.5          # an action off its label by more than this on a dimension (also scripts/label_closed_loop.py)
 
 
 def drive_episode(env, expert, policy, task, seed: int, beta: float, rng: np.random.Generator):
@@ -160,13 +160,14 @@ def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
     if src_p.resolve() == dst_p.resolve():
         raise ValueError("relabel writes a new file; give an --out other than the source")
     suite = get_suite(suite_name)
+    with h5py.File(src_p, "r") as f:         # checked before copying, so a refused file leaves nothing behind
+        if f.attrs.get("suite") != suite.name:
+            raise ValueError(f"{src_p} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}")
     tmp = dst_p.with_suffix(".partial.hdf5")
     shutil.copyfile(src_p, tmp)
     changed = total = 0
     with h5py.File(tmp, "a") as f:
         data = f["data"]
-        if f.attrs.get("suite") != suite.name:
-            raise ValueError(f"{src_p} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}")
         experts = {}
         for n in tqdm(demo_names(data), disable=not progress, mininterval=2.0, desc=f"relabel {src_p.name}"):
             g = data[n]

@@ -1,12 +1,13 @@
 """Closed-loop diagnosis (LIBERO-Long-like): the policy acts (AR, whole chunks); the Markov expert labels every visited
 state. Usage: python scripts/label_closed_loop.py CHECKPOINT EPISODES_PER_TASK > out.json
-Reports, per expert phase, the share of steps whose executed action is off the expert's by > 0.5 on some dimension,
+Reports, per expert phase, the share of steps whose executed action is off the expert's by > BIG_ERROR (0.5) on some dimension,
 and the phase at the first big error of each episode."""
 import sys, json, collections, numpy as np, torch
 torch.set_num_threads(1)
 from suites.libero_long import make_suite
 from models.checkpoint import load_checkpoint
 from bench.policy import TokenPolicy
+from bench.dagger import BIG_ERROR
 s = make_suite(); ck = sys.argv[1]; n = int(sys.argv[2])
 model, atok, itok, _ = load_checkpoint(ck, suite="libero_long", action_dim=7)
 pol = TokenPolicy(model, atok, itok, "ar")
@@ -18,9 +19,9 @@ for name in s.tasks:
         step, seen_first, done = 0, False, False
         while step < t.max_steps and not done:
             for a in pol.act(obs):
-                e = ex.act(obs); err = np.abs(a - e); big = err.max() > 0.5
+                e = ex.act(obs); err = np.abs(a - e); big = err.max() > BIG_ERROR
                 ph = ex.phase if ":" in ex.phase else ex.phase + ":"     # skill:step, e.g. reach:travel
-                by_phase[ph][0] += int(big); by_phase[ph][1] += 1; dims += err > 0.5; total += 1
+                by_phase[ph][0] += int(big); by_phase[ph][1] += 1; dims += err > BIG_ERROR; total += 1
                 if big and not seen_first:
                     first[ph] += 1; seen_first = True
                 obs, _, term, trunc, info = env.step(a); step += 1
