@@ -239,7 +239,7 @@ def test_reach_action_is_continuous_in_the_hand_position():
     from scipy.spatial.transform import Rotation
     from suites.libero_long.expert import DOWN
     g = ex.pos("red_cube") + [0, 0, ex.grasp_offset("red_cube")]
-    quat = (Rotation.from_euler("z", ex.grasp_yaw("red_cube")) * DOWN).as_quat()     # hand already turned (xyzw)
+    quat = (Rotation.from_euler("z", ex.grasp_yaw("red_cube")) * DOWN).as_quat()     # hand at the grasp yaw (xyzw)
     path = [g + [0.08 - 0.0005 * i, 0.0, 0.01 + 0.00075 * i] for i in range(160)]    # from beside-and-low to above
     top = path[-1]
     path += [top + [0.0, 0.0, -0.0005 * i] for i in range(1, 200)]                   # then down to 2 cm above
@@ -251,6 +251,30 @@ def test_reach_action_is_continuous_in_the_hand_position():
     jumps = np.abs(np.diff(np.array(acts), axis=0)).max()
     assert {"reach:rise", "reach:descend"} <= phases, phases
     assert jumps < 0.1, jumps
+
+
+def test_grasp_rotation_does_not_depend_on_the_object_yaw():
+    """The grasp yaw is one constant (expert.GRASP_YAW): turning the object to grasp, or a neighbour, to either end of
+    the placement range leaves the reach's rotation action as it was; it used to follow the object's yaw through a
+    discrete choice among its symmetric grasp yaws, which behaviour cloning got wrong (README)."""
+    from scipy.spatial.transform import Rotation
+    name = "cube_and_lemon_on_plate"
+    task, env = SUITE.task(name), env_for(name)
+    obs, _ = env.reset(options={"init_state": 0})
+    ex = task.make_expert()
+    base = ex.act(obs)
+    assert ex.phase.startswith("reach")
+    rots = []
+    for who in ("red_cube", "blue_cube"):
+        for yaw in (-0.25, 0.25):
+            st = obs["state"].copy()
+            i = 7 * ex.index[who] + 3
+            x, y, z, w = Rotation.from_euler("z", yaw).as_quat()
+            st[i:i + 4] = (w, x, y, z)
+            a = ex.act({**obs, "state": st})
+            assert ex.phase.startswith("reach")
+            rots.append(a[3:6])
+    assert len(rots) == 4 and np.abs(np.array(rots) - base[3:6]).max() < 1e-9
 
 
 def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):

@@ -12,8 +12,8 @@ results/libero_long/probes/README.md). A Markov expert also re-grasps when an ob
 Skills: pick (approach above, descend, close, lift, carry, lower, release), pull / push a drawer by hooking its handle
 bar with the closed gripper, slide a box lid by pushing its knob. Position control is proportional on the
 end-effector error (the OSC goal is clipped to 0.05 m/step and lags, so a P-gain ~10/m saturates only far away);
-orientation is held pointing down, with the yaw turned to the object's for grasps (the smallest turn among the
-object's symmetric grasp yaws that keeps clear of tall neighbours).
+orientation is held pointing down, at one fixed yaw for every grasp (grasp_yaw() says why; the object's own yaw varies
+by at most 0.25 rad).
 """
 from __future__ import annotations
 
@@ -31,23 +31,14 @@ GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0
 GAP_OPEN = 0.074                # finger gap (m) above which the gripper counts as open (fully open: 0.080)
 # where to hold each kind, above its AABB centre (tall milk cartons are held high: the palm meets the carton top 0.035 m above the grip site)
 GRASP_DZ = {"milk": 0.04}
-# grasp yaws equivalent for the object (fingers close along the hand's y axis); the lemon is only graspable across
-YAW_SYMMETRY = {"cube": np.pi / 2, "milk": np.pi / 2, "can": np.pi / 2, "lemon": np.pi, "bread": np.pi / 2}
-HAND_HALF = (0.045, 0.12)     # Panda hand footprint (x, y in the hand frame), from 0.026 m above the grip site up
-FINGER_HALF = (0.02, 0.06)    # open fingers' footprint, reaching 0.02 m below the grip site
+GRASP_YAW = 0.0               # hand yaw for every grasp (fingers close along world y); see grasp_yaw()
 FUNNEL_SLOPE, FUNNEL_ROT, FUNNEL_FADE = 3.0, 0.3, 0.03   # reach funnel (see funnel()): m per m, m per rad, m
-YAW_CLEARANCE = 0.0           # clearance (m) beyond which the grasp yaw is the smallest turn (was 0.03: see README)
-FIXTURE_RADIUS = {"bin": 0.09, "cabinet": 0.1, "box": 0.075}
 # finger gap when closed on each kind (measured: robot0_gripper_qpos[0] - [1] while carrying)
 GRIP_WIDTH = {"cube": 0.0406, "can": 0.0497, "milk": 0.0396, "lemon": 0.0353, "bread": 0.0452}
 
 
 def _base_kind(kind: str) -> str:
     return "cube" if kind.startswith("cube:") else kind
-
-
-def _wrap(a: float, period: float) -> float:
-    return (a + period / 2) % period - period / 2
 
 
 class ScriptedExpert:
@@ -188,38 +179,12 @@ class ScriptedExpert:
         return (lo + hi) / 2 + GRASP_DZ.get(_base_kind(self.kind[name]), 0.0)
 
     def grasp_yaw(self, obj):
-        """Among the object's symmetric grasp yaws, the one whose hand footprint keeps the most clearance from
-        neighbours tall enough to reach the hand (the hand is ~0.2 m wide across the fingers); beyond 3 cm of
-        clearance the smallest turn. Recomputed every step from the scene, so it stays a function of the observation."""
-        gz = self.grasp_offset(obj)
-        base = _wrap(self.obj_yaw(obj), YAW_SYMMETRY[_base_kind(self.kind[obj])])
-        cands = [base + k * np.pi / 2 for k in (-1, 0, 1)]
-        cands = [c for c in cands if abs(c) <= np.pi / 2 + 1e-6
-                 and abs(_wrap(c - base, YAW_SYMMETRY[_base_kind(self.kind[obj])])) < 1e-6]
-        p = self.pos(obj)
-        grip_z = p[2] + gz
-
-        def clearance(yaw):
-            c, s = np.cos(yaw), np.sin(yaw)
-            worst = np.inf
-            for other, kind in self.kind.items():
-                if other == obj or kind == "plate":
-                    continue
-                q = self.pos(other)
-                if kind in FIXTURE_RADIUS:
-                    r, top = FIXTURE_RADIUS[kind], np.inf
-                else:
-                    lo, hi, r = O.KIND_EXTENT[_base_kind(kind)]
-                    top = q[2] + hi
-                d = q[:2] - p[:2]
-                local = np.abs([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-                for half, bottom in ((HAND_HALF, grip_z + 0.026), (FINGER_HALF, grip_z - 0.02)):
-                    if top > bottom:
-                        worst = min(worst, max(local[0] - half[0], local[1] - half[1]) - r)
-            return worst
-
-        scores = [(min(clearance(c), YAW_CLEARANCE), -abs(c), c) for c in cands]   # beyond it prefer the smallest turn
-        return max(scores)[2]
+        """The hand grasps at the same yaw (GRASP_YAW) whatever the object's: objects are placed within +-0.25 rad
+        of it (tasks.py), which the parallel fingers square up on closing. Turning to the object's yaw (the smallest
+        turn among its symmetric grasp yaws, or the one keeping clear of neighbours) made the turn's direction a
+        discrete choice that behaviour cloning got wrong from the first step (README); a constant makes the rotation
+        labels a function of the hand's own yaw only. `obj` is kept for the protocol (a task may need per-object yaws)."""
+        return GRASP_YAW
 
     def width(self, obj):
         return GRIP_WIDTH[_base_kind(self.kind[obj])]
