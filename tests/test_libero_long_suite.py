@@ -277,6 +277,32 @@ def test_grasp_rotation_does_not_depend_on_the_object_yaw():
     assert len(rots) == 4 and np.abs(np.array(rots) - base[3:6]).max() < 1e-9
 
 
+def test_hand_room_keeps_tall_neighbours_out_of_the_hand_footprint():
+    """Items marked hand_room (bread and milk in bread_on_plate_and_milk_in_bin) get no item taller than scene.TALL
+    inside the hand's footprint at the grasp yaw, on every evaluation initial state. Before the rule (and with a tall
+    can among the distractors) the expert's hand came down on the can or the bin in 5 of the first 12 states."""
+    from suites.libero_long.scene import HAND_HALF_XY, ROOM_MARGIN, TALL
+    name = "bread_on_plate_and_milk_in_bin"
+    env = env_for(name)
+    scene = env.scene
+    roomy = [it.name for it in scene.items if it.hand_room]
+    assert roomy == ["bread", "milk"]
+    checked = 0
+    for i in range(50):
+        env.reset(options={"init_state": i})
+        for a in roomy:
+            pa = scene.body_pos(a)[:2]
+            for it in scene.items:
+                lo, hi = scene.extent(it.name)
+                if it.name == a or hi[2] - lo[2] <= TALL:
+                    continue
+                r = float(np.linalg.norm(np.maximum(-lo[:2], hi[:2])))
+                d = np.abs(scene.body_pos(it.name)[:2] - pa)
+                assert np.any(d >= np.array(HAND_HALF_XY) + r + ROOM_MARGIN - 2e-3), (i, a, it.name, d)
+                checked += 1
+    assert checked >= 50
+
+
 def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):
     import h5py
     from suites.libero_long.env import upgrade_demo_file

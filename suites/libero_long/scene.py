@@ -19,6 +19,9 @@ from . import objects as O
 
 TABLE_SIZE = (0.9, 1.2, 0.05)
 TABLE_TOP = 0.8
+# The Panda hand seen from above at the expert's grasp yaw (fingers closing along world y): half extents in x and y
+# from 0.026 m above the grip site up. Items with `hand_room` get no neighbour taller than TALL inside it.
+HAND_HALF_XY, TALL, ROOM_MARGIN = (0.045, 0.12), 0.06, 0.01
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,7 @@ class Item:
     region: tuple[float, float, float, float]   # x_lo, x_hi, y_lo, y_hi on the table (table centre = origin)
     yaw: tuple[float, float] = (-0.25, 0.25)
     joint_init: tuple[float, float] = (0.0, 0.0)   # articulated fixtures: initial joint range
+    hand_room: bool = False                     # keep the grasping hand's footprint clear of tall neighbours (_place)
 
     @property
     def fixture(self) -> bool:
@@ -108,29 +112,53 @@ class LongHorizonScene(ManipulationEnv):
             self._place(self.placement_rng)
 
     def _place(self, rng: np.random.Generator):
+        """Draw every item's place from its region (greedy, in item order, rejecting overlaps and tall items in a
+        hand_room item's hand footprint); a draw that paints itself into a corner starts over from the first item
+        with the same generator, so a seed still gives one layout."""
+        for _ in range(50):
+            layout = self._draw_layout(rng)
+            if layout is not None:
+                break
+        else:
+            raise RuntimeError(f"could not place the items {[it.name for it in self.items]} in their regions")
         m, d = self.sim.model._model, self.sim.data._data
-        placed: list[tuple[np.ndarray, float]] = []
-        for it in self.items:
-            lo, hi = self.extent(it.name)
-            radius = float(np.linalg.norm(np.maximum(-lo[:2], hi[:2])))
-            for _ in range(500):
-                xy = np.array([rng.uniform(it.region[0], it.region[1]), rng.uniform(it.region[2], it.region[3])])
-                if all(np.linalg.norm(xy - p) > radius + r + 0.01 for p, r in placed):
-                    break
-            else:
-                raise RuntimeError(f"could not place {it.name!r} in region {it.region}")
-            yaw = rng.uniform(*it.yaw)
-            placed.append((xy, radius))
+        for it, xy, yaw, joint in layout:
+            lo, _ = self.extent(it.name)
             pos = np.array([xy[0], xy[1], TABLE_TOP - lo[2] + 0.001])
             if it.fixture:
                 m.body_pos[self.body_ids[it.name]] = pos
                 m.body_quat[self.body_ids[it.name]] = _yaw_quat(yaw)
-                if it.name in self.art_qpos:
-                    d.qpos[self.art_qpos[it.name]] = rng.uniform(*it.joint_init)
+                if joint is not None:
+                    d.qpos[self.art_qpos[it.name]] = joint
             else:
                 a = self.free_qpos[it.name]
                 d.qpos[a:a + 7] = np.concatenate([pos, _yaw_quat(yaw)])
         mujoco.mj_forward(m, d)
+
+    def _draw_layout(self, rng: np.random.Generator):
+        placed: list[tuple[np.ndarray, float, bool, bool]] = []    # xy, radius, tall, hand_room
+        layout = []
+
+        def in_hand(centre, other, r):     # `other` (radius r) inside the hand footprint over `centre`
+            return bool(np.all(np.abs(other - centre) < np.array(HAND_HALF_XY) + r + ROOM_MARGIN))
+
+        for it in self.items:
+            lo, hi = self.extent(it.name)
+            radius = float(np.linalg.norm(np.maximum(-lo[:2], hi[:2])))
+            tall = bool(hi[2] - lo[2] > TALL)
+            for _ in range(500):
+                xy = np.array([rng.uniform(it.region[0], it.region[1]), rng.uniform(it.region[2], it.region[3])])
+                if all(np.linalg.norm(xy - p) > radius + r + 0.01
+                       and not (it.hand_room and t and in_hand(xy, p, r))
+                       and not (room and tall and in_hand(p, xy, radius)) for p, r, t, room in placed):
+                    break
+            else:
+                return None
+            yaw = rng.uniform(*it.yaw)      # drawn in this order (xy, yaw, joint) so that layouts stay as they were
+            joint = rng.uniform(*it.joint_init) if it.fixture and it.name in self.art_qpos else None
+            placed.append((xy, radius, tall, it.hand_room))
+            layout.append((it, xy, yaw, joint))
+        return layout
 
     # ---- SceneView (predicates) ---------------------------------------------------------------------------------
     def body_pos(self, name):

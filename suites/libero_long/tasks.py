@@ -25,8 +25,8 @@ class TaskSpec:
     max_steps: int = MAX_STEPS
 
 
-def _obj(name, kind, x=NEAR, y=(-0.3, 0.3), yaw=(-0.25, 0.25)):
-    return Item(name, kind, (x[0], x[1], y[0], y[1]), yaw=yaw)
+def _obj(name, kind, x=NEAR, y=(-0.3, 0.3), yaw=(-0.25, 0.25), hand_room=False):
+    return Item(name, kind, (x[0], x[1], y[0], y[1]), yaw=yaw, hand_room=hand_room)
 
 
 BIN = Item("bin", "bin", (0.04, 0.12, 0.16, 0.26), yaw=(-0.15, 0.15))
@@ -95,11 +95,13 @@ TASKS = [
              (("push", "cabinet"), ("pick", "can", ("on", "plate", (0.0, 0.0)))),
              ("milk", "yellow_cube")),
     TaskSpec("bread_on_plate_and_milk_in_bin", "put the bread on the plate and the milk in the bin",
-             (BIN, PLATE, _obj("bread", "bread", y=(-0.1, 0.1)), _obj("milk", "milk", y=(-0.1, 0.1)),
-              _obj("can", "can", y=(-0.1, 0.1)), _obj("red_cube", "cube:red", y=(-0.1, 0.1))),
+             # four loose objects between the bin and the plate: the two to pick keep room for the hand (scene._place)
+             (BIN, PLATE, _obj("bread", "bread", y=(-0.1, 0.1), hand_room=True),
+              _obj("milk", "milk", y=(-0.1, 0.1), hand_room=True),
+              _obj("lemon", "lemon", y=(-0.1, 0.1)), _obj("red_cube", "cube:red", y=(-0.1, 0.1))),
              (On("bread", "plate"), In("milk", "bin")),
              (("pick", "bread", ("on", "plate", (0.0, 0.0))), ("pick", "milk", ("in", "bin", (0.0, 0.0)))),
-             ("can", "red_cube")),
+             ("lemon", "red_cube")),
     TaskSpec("red_cube_on_plate_and_blue_on_red", "put the red cube on the plate and stack the blue cube on it",
              (PLATE, _obj("red_cube", "cube:red", y=(-0.05, 0.3)), _obj("blue_cube", "cube:blue", y=(-0.05, 0.3)),
               _obj("lemon", "lemon", y=(-0.05, 0.3)), _obj("green_cube", "cube:green", y=(-0.05, 0.3))),
