@@ -107,9 +107,6 @@ class ScriptedExpert:
         w, x, y, z = self.obs["state"][i:i + 4]
         return Rotation.from_quat([x, y, z, w])
 
-    def obj_yaw(self, name):
-        return float(self.quat(name).as_euler("xyz")[2])
-
     def hand_yaw(self):
         q = self.obs["proprio"][3:7]                  # xyzw
         return float((Rotation.from_quat(q) * DOWN.inv()).as_euler("xyz")[2])
@@ -182,8 +179,9 @@ class ScriptedExpert:
         """The hand grasps at the same yaw (GRASP_YAW) whatever the object's: objects are placed within +-0.25 rad
         of it (tasks.py), which the parallel fingers square up on closing. Turning to the object's yaw (the smallest
         turn among its symmetric grasp yaws, or the one keeping clear of neighbours) made the turn's direction a
-        discrete choice that behaviour cloning got wrong from the first step (README); a constant makes the rotation
-        labels a function of the hand's own yaw only. `obj` is kept for the protocol (a task may need per-object yaws)."""
+        discrete choice the cloned policy followed badly; a constant makes the rotation labels a function of the
+        hand's own yaw only (that was not what held back the pick-and-place tasks, README). The hand needs room at
+        this yaw: see scene.Item.hand_room. `obj` is kept for the protocol (a task may need per-object yaws)."""
         return GRASP_YAW
 
     def width(self, obj):
