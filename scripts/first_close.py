@@ -7,23 +7,14 @@ import json
 import sys
 
 import numpy as np
-import torch
-
-from bench.policy import TokenPolicy
-from models.checkpoint import load_checkpoint
-from suites.libero_long import make_suite
 from suites.libero_long.scene import TABLE_TOP
 
-torch.set_num_threads(1)
+from probe_setup import policy_and_tasks
+
 FIXTURE_KINDS = ("bin", "plate", "cabinet", "box")
-s = make_suite()
-ck, n = sys.argv[1], int(sys.argv[2])
-model, atok, itok, _ = load_checkpoint(ck, suite="libero_long", action_dim=7)
-pol = TokenPolicy(model, atok, itok, "ar")
+s, ck, n, pol, tasks = policy_and_tasks()
 out = {}
-for name in s.tasks:
-    t = s.task(name)
-    env, ex = t.make_env(use_image=False), t.make_expert()
+for name, t, env, ex in tasks:
     rows = []
     for idx in range(n):
         obs, _ = env.reset(seed=s.seed(name, "eval", idx))
@@ -42,7 +33,6 @@ for name in s.tasks:
                 obs, *_ = env.step(a)
                 step += 1
         rows.append(hit)
-    env.close()
     done = [r for r in rows if r is not None]
     out[name] = {"closes": len(done), "on_target": sum(r[0] == r[1] for r in done), "rows": rows}
     print(name, out[name], file=sys.stderr, flush=True)

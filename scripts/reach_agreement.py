@@ -7,22 +7,13 @@ import json
 import sys
 
 import numpy as np
-import torch
-
-from bench.policy import TokenPolicy
-from models.checkpoint import load_checkpoint
 from bench.dagger import BIG_ERROR
-from suites.libero_long import make_suite
 
-torch.set_num_threads(1)
-s = make_suite()
-ck, n = sys.argv[1], int(sys.argv[2])
-model, atok, itok, _ = load_checkpoint(ck, suite="libero_long", action_dim=7)
-pol = TokenPolicy(model, atok, itok, "ar")
+from probe_setup import policy_and_tasks
+
+s, ck, n, pol, tasks = policy_and_tasks()
 out = {}
-for name in s.tasks:
-    t = s.task(name)
-    env, ex = t.make_env(use_image=False), t.make_expert()
+for name, t, env, ex in tasks:
     away = total = first_away = off = steps = 0
     for idx in range(n):
         obs, _ = env.reset(seed=s.seed(name, "eval", idx))
@@ -43,7 +34,6 @@ for name in s.tasks:
                 if step == 0:
                     first_away += bad
             obs, *_ = env.step(e)
-    env.close()
     out[name] = {"reach_steps": steps, "off_share": round(off / max(steps, 1), 3),
                  "away_share": round(away / max(total, 1), 3), "away_at_step0": first_away}
     print(name, out[name], file=sys.stderr, flush=True)
