@@ -5,6 +5,7 @@ BIN     := $(VENV)/bin
 SUITE   ?= metaworld
 EPISODES ?= 10
 WORKERS ?= 0
+MODEL   ?=
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
@@ -23,10 +24,11 @@ setup: $(BIN)/.installed
 test: setup
 	$(BIN)/python -m pytest -q
 
-# The comparison table: every decoder on every task of $(SUITE), same episodes for every method.
+# The comparison table: every decoder on every task of $(SUITE), same episodes for every method. MODEL swaps the
+# teacher (e.g. MODEL=teacher_state); the student rows join beside the teacher the student was distilled from.
 bench: setup
 	$(BIN)/python -m bench.run --suite $(SUITE) --preset bench --episodes $(EPISODES) --workers $(WORKERS) \
-		--out results/$(SUITE)/bench
+		$(if $(MODEL),--model $(MODEL)) --out results/$(SUITE)/bench$(if $(MODEL),_$(MODEL))
 
 bench-decoders: setup
 	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out results/micro

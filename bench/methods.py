@@ -6,6 +6,7 @@ the student when the suite ships one (that is CEED) and the teacher otherwise; t
 """
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,14 @@ def checkpoint_path(suite: str, model: str) -> Path:
 
 def has_student(suite: str) -> bool:
     return (checkpoint_path(suite, "student") / "config.json").is_file()
+
+
+def student_teacher(suite: str) -> str:
+    """The model the suite's shipped student was distilled from (its checkpoint record's `teacher`): a model name
+    when that is a checkpoint shipped for the suite (teacher, teacher_state), else its path."""
+    rec = json.loads((checkpoint_path(suite, "student") / "config.json").read_text())["record"]
+    p = Path(rec.get("teacher", "teacher"))
+    return p.name if p.parent.name == suite and (CHECKPOINTS / suite / p.name).is_dir() else str(p)
 
 
 def make_method(suite: str, decoder: str, options: dict | None = None, model: str | None = None) -> Method:
@@ -98,24 +107,27 @@ def parse_method(suite: str, spec: str) -> Method:
     return make_method(suite, m["dec"], opts, m["model"])
 
 
-def preset(name: str, suite: str, teacher: str = "teacher") -> list[Method]:
+def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
     """bench: the comparison table (with a student: every exit point on teacher and student, the seed's Table 7);
-    table7: only the exit-point grid. `teacher` swaps the teacher rows' model (e.g. teacher_state); the student rows
-    are added only with the default teacher, the one the shipped student was distilled from."""
+    table7: only the exit-point grid. `teacher` swaps the teacher rows' model (bench: default `teacher`; table7:
+    default the one the shipped student was distilled from). The student rows are added only beside the teacher the
+    student was distilled from, so that every student row has its own teacher's AR row to compare with."""
     if name == "bench":
+        teacher = teacher or "teacher"
         ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", model=teacher)]
         ms += [make_method(suite, "early_exit", {"sigma": s}, teacher) for s in (16, 12, 8, 4)]
         ms.append(make_method(suite, "fastv", {"k": 2, "ratio": 0.5}, teacher))
-        if has_student(suite) and teacher == "teacher":     # the student rows double as the seed's Table 7 (exit points with consistency)
+        if has_student(suite) and teacher == student_teacher(suite):   # the student rows double as Table 7
             ms += [make_method(suite, "consistency")] + [make_method(suite, "ceed", {"sigma": s})
                                                          for s in (16, 12, 8, 4)]
         return ms
     if name == "table7":
         if not has_student(suite):
             raise FileNotFoundError(f"preset table7 needs the student of suite {suite!r}")
+        teacher = teacher or student_teacher(suite)
         ms = []
-        for model in ("teacher", "student"):
+        for model in (teacher, "student"):
             ms.append(make_method(suite, "jacobi", model=model))
             ms += [make_method(suite, "early_exit", {"sigma": s}, model) for s in (16, 12, 8, 4)]
-        return [make_method(suite, "ar", model="teacher")] + ms
+        return [make_method(suite, "ar", model=teacher)] + ms
     raise KeyError(f"unknown preset {name!r}; valid: bench, table7")

@@ -134,7 +134,7 @@ def resolve_methods(a) -> list:
     if a.preset and a.methods:
         raise ValueError("pass --preset or --methods, not both")
     if a.preset:
-        return preset(a.preset, a.suite, a.model or "teacher")
+        return preset(a.preset, a.suite, a.model)
     if a.methods:
         ms = [parse_method(a.suite, spec) for spec in a.methods]
         if len({m.label for m in ms}) < len(ms):

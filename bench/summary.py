@@ -179,8 +179,11 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
         return f"{r['tok_s_mean']:.0f} | {r['speedup']:.2f}x | {r['iterations']:.2f} | {success_ci(r)}"
     lines = ["| exit point | teacher tok/s | speedup | iterations | success [95% CI] | student tok/s | speedup | "
              "iterations | success [95% CI] |", "|---|---|---|---|---|---|---|---|---|"]
+    teachers = [m for m in t["model"].unique() if m != "student"]    # teacher, or the one the student came from
+    if len(teachers) != 1:
+        return None
     for sigma in (None, 16, 12, 8, 4):
-        a, b = cell("teacher", sigma), cell("student", sigma)
+        a, b = cell(teachers[0], sigma), cell("student", sigma)
         if a is None or b is None:
             return None
         lines.append(f"| {'none' if sigma is None else sigma} | {a} | {b} |")

@@ -172,6 +172,24 @@ def test_every_table_label_parses_back_to_its_method():
     assert p.opts == {"k": 2, "ratio": 0.25} and p.model == "/some/where/ckpt" and p.label == "fastv(k=2,ratio=0.25)@ckpt"
 
 
+def test_student_rows_sit_beside_the_teacher_the_student_came_from(tmp_path, monkeypatch):
+    import json
+    import bench.methods as methods
+    for name in ("teacher", "teacher_state", "student"):
+        (tmp_path / "suiteX" / name).mkdir(parents=True)
+    (tmp_path / "suiteX" / "student" / "config.json").write_text(
+        json.dumps({"record": {"teacher": "models/checkpoints/suiteX/teacher_state"}}))
+    monkeypatch.setattr(methods, "CHECKPOINTS", tmp_path)
+    assert methods.student_teacher("suiteX") == "teacher_state"
+    t7 = methods.preset("table7", "suiteX")
+    assert [m.model for m in t7] == ["teacher_state"] * 6 + ["student"] * 5 and t7[0].decoder == "ar"
+    bench_default = methods.preset("bench", "suiteX")        # the camera teacher: no student rows beside it
+    assert {m.model for m in bench_default} == {"teacher"}
+    bench_state = methods.preset("bench", "suiteX", "teacher_state")
+    assert [m.label for m in bench_state][-5:] == ["consistency@student"] + [
+        f"ceed(sigma={s})@student" for s in (16, 12, 8, 4)]
+
+
 def test_exit_point_grid_needs_every_cell():
     from bench.summary import exit_point_markdown
     rows = [{"model": m, "decoder": d, "sigma": s, "tok_s_mean": 100.0, "speedup": 1.0, "iterations": 5.0,
@@ -181,3 +199,5 @@ def test_exit_point_grid_needs_every_cell():
     md = exit_point_markdown(pd.DataFrame(rows))
     assert md is not None and md.count("\n") == 6 and "| none |" in md and "| 4 |" in md
     assert exit_point_markdown(pd.DataFrame(rows[:-1])) is None        # student sigma=4 missing
+    renamed = pd.DataFrame(rows).replace({"model": {"teacher": "teacher_state"}})   # the student's own teacher
+    assert exit_point_markdown(renamed) == md
