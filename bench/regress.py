@@ -25,7 +25,7 @@ from models.data import to_prefix
 
 from .env_info import environment
 from .metrics import agreement, decode_metrics
-from .methods import checkpoint_path, has_student
+from .methods import checkpoint_path, has_student, student_teacher
 
 ROOT = Path(__file__).resolve().parent.parent
 REGRESS = ROOT / "results" / "regress"
@@ -93,7 +93,8 @@ def _batches(pre: dict[str, np.ndarray], size: int = BATCH):
 
 
 def methods_for(suite: str):
-    return METHODS + (STUDENT_METHODS if has_student(suite) else [])
+    # the prefixes are the teacher's observations: the student rows need a student distilled from that teacher
+    return METHODS + (STUDENT_METHODS if has_student(suite) and student_teacher(suite) == "teacher" else [])
 
 
 def deterministic_figures(suite: str) -> dict[str, dict]:
