@@ -31,7 +31,8 @@ def ablation_rows(suite: str, summary: pd.DataFrame, students: list[str]) -> pd.
         rows.append({"student": name, "labels": rec.get("labels"), "w": rec.get("w"),
                      "consistency": rec.get("consistency"), "steps": rec.get("steps"),
                      "val passes teacher": vp.get("teacher"), "val passes student": vp.get("student"),
-                     "iterations": r["iterations"], "fixed": r["fixed_tokens"], "speedup": r["speedup"],
+                     "iterations": r["iterations"], "fixed": r["fixed_tokens"],
+                     "fixed_by_input": r.get("fixed_by_input", float("nan")), "speedup": r["speedup"],
                      "success": r["success"], "success_lo": r["success_lo"], "success_hi": r["success_hi"],
                      "episodes": r["episodes"]})
     return pd.DataFrame(rows)
@@ -39,18 +40,18 @@ def ablation_rows(suite: str, summary: pd.DataFrame, students: list[str]) -> pd.
 
 def to_markdown(t: pd.DataFrame, reference: pd.DataFrame) -> str:
     lines = ["| student | labels | w | L_C | steps | val passes (teacher -> student) | iterations | fixed | "
-             "speedup vs AR | success [95% CI] | episodes |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "fixed|in | speedup vs AR | success [95% CI] | episodes |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for _, r in t.iterrows():
         lines.append(f"| {r['student']} | {r['labels']} | {r['w']:g} | {'on' if r['consistency'] else 'off'} | "
                      f"{r['steps']} | {r['val passes teacher']:.2f} -> {r['val passes student']:.2f} | "
-                     f"{r['iterations']:.2f} | {r['fixed']:.2f} | {r['speedup']:.2f}x | {success_ci(r)} | "
+                     f"{r['iterations']:.2f} | {r['fixed']:.2f} | {r['fixed_by_input']:.2f} | {r['speedup']:.2f}x | {success_ci(r)} | "
                      f"{r['episodes']} |")
     lines += ["", "Reference rows of the same run:", ""]
     for _, r in reference.iterrows():
         lines.append(f"- {r['method']}: iterations {r['iterations']:.2f}, speedup {r['speedup']:.2f}x, success "
                      f"{success_ci(r)}")
     lines += ["", "val passes = mean Jacobi forward passes per chunk on the held-out demonstration observations (from the "
-              "checkpoint record); iterations, fixed tokens, speedup (mean tok/s over ar@teacher's) and success come "
+              "checkpoint record); iterations, fixed tokens (fixed|in: by the pass's input, see the run's summary.md), speedup (mean tok/s over ar@teacher's) and success come "
               "from the evaluation run's summary.csv."]
     return "\n".join(lines) + "\n"
 

@@ -4,6 +4,11 @@
   logits; Jacobi: including the confirming pass).
 - fixed tokens: positions that reach their final value at a pass when some earlier position is still wrong, and keep
   it to the end (CLLM's stationary tokens). The initial guess (row 0) does not count as reaching a value.
+- fixed by input: positions that reach their final value at a pass whose *input* (the previous row) still had an
+  earlier position wrong, and keep it: tokens predicted right "even if preceding tokens are incorrect" (the seed's
+  Section 5 wording). For converged Jacobi a superset of the fixed tokens above (its correct prefix only grows); unlike them it also
+  counts the tokens a pass fast-forwards and a chunk that is right after one pass (n-1, less chance matches of the
+  guess), where the count above gives 0 because nothing is wrong any more in the row that holds them.
 - fast-forward: tokens gained by the correct prefix beyond one per pass, summed over passes.
 - agreement with AR: share of output tokens equal to greedy AR's on the same prefix; action L1 to AR's action.
 """
@@ -27,8 +32,9 @@ def token_masks(tr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return correct, kept, earlier_wrong
 
 
-def fixed_tokens(trajectory, passes) -> np.ndarray:
-    """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed-token counts; the final value is row `passes`."""
+def fixed_tokens(trajectory, passes, by_input: bool = False) -> np.ndarray:
+    """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed-token counts; the final value is row `passes`.
+    `by_input`: look for the earlier wrong position in the pass's input row instead of its output row."""
     traj, passes = _np(trajectory), _np(passes)
     out = np.zeros(len(traj), dtype=np.int64)
     for b, (tr, p) in enumerate(zip(traj, passes)):
@@ -37,7 +43,7 @@ def fixed_tokens(trajectory, passes) -> np.ndarray:
         tr = tr[: p + 1]
         _, kept, earlier_wrong = token_masks(tr)
         t_reach = np.argmax(kept[1:], axis=0) + 1                      # first pass from which it stays final
-        out[b] = int(earlier_wrong[t_reach, np.arange(tr.shape[1])].sum())
+        out[b] = int(earlier_wrong[t_reach - int(by_input), np.arange(tr.shape[1])].sum())
     return out
 
 
@@ -67,10 +73,12 @@ def action_l1(actions, ref_actions) -> np.ndarray:
 
 
 def decode_metrics(result) -> dict[str, np.ndarray]:
-    """Per batch element: iterations, fixed_tokens, fast_forward (zeros where no trajectory was recorded)."""
+    """Per batch element: iterations, fixed_tokens, fixed_by_input, fast_forward (zeros where no trajectory was
+    recorded)."""
     passes = _np(result.forward_passes)
     if result.trajectory is None:
         zeros = np.zeros_like(passes)
-        return {"iterations": passes, "fixed_tokens": zeros, "fast_forward": zeros}
+        return {"iterations": passes, "fixed_tokens": zeros, "fixed_by_input": zeros, "fast_forward": zeros}
     return {"iterations": passes, "fixed_tokens": fixed_tokens(result.trajectory, passes),
+            "fixed_by_input": fixed_tokens(result.trajectory, passes, by_input=True),
             "fast_forward": fast_forward(result.trajectory, passes)}

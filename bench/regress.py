@@ -107,20 +107,21 @@ def deterministic_figures(suite: str) -> dict[str, dict]:
         if model not in models:
             models[model] = load_checkpoint(checkpoint_path(suite, model), suite=suite)[0]
         m = models[model]
-        its, fixed, toks = [], [], []
+        its, fixed, fixed_in, toks = [], [], [], []
         for b, batch in enumerate(_batches(pre)):
             o = dict(opts, **({"seed": b} if get_decoder(dec).iterative else {}))
             res, _, _ = get_decoder(dec).run(m, batch, **o)
             mt = decode_metrics(res)
             its.append(mt["iterations"])
             fixed.append(mt["fixed_tokens"])
+            fixed_in.append(mt["fixed_by_input"])
             toks.append(res.tokens)
-        its, fixed, toks = np.concatenate(its), np.concatenate(fixed), torch.cat(toks)
+        its, fixed, fixed_in, toks = np.concatenate(its), np.concatenate(fixed), np.concatenate(fixed_in), torch.cat(toks)
         if label == "ar":
             ar_tokens = toks
         n = m.tokens_per_chunk
         out[label] = {"model": model, "n": n, "iterations_mean": float(its.mean()), "iterations_max": int(its.max()),
-                      "fixed_tokens_mean": float(fixed.mean()),
+                      "fixed_tokens_mean": float(fixed.mean()), "fixed_by_input_mean": float(fixed_in.mean()),
                       "agreement_ar": float(agreement(toks, ar_tokens).mean()),
                       "iteration_speedup": float((n - 1) / its.mean())}
     return out
@@ -162,12 +163,12 @@ def make_baseline(suites: list[str]) -> dict:
 
 
 def baseline_table(base: dict) -> str:
-    lines = ["| suite | method | model | iterations mean | max | fixed tokens | agreement ar | iteration speedup | "
-             "wall speedup |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| suite | method | model | iterations mean | max | fixed tokens | fixed by input | agreement ar | iteration speedup | "
+             "wall speedup |", "|---|---|---|---|---|---|---|---|---|---|"]
     for s, figs in base["suites"].items():
         for label, f in figs.items():
             lines.append(f"| {s} | {label} | {f['model']} | {f['iterations_mean']:.2f} | {f['iterations_max']} | "
-                         f"{f['fixed_tokens_mean']:.2f} | {f['agreement_ar']:.3f} | {f['iteration_speedup']:.2f}x | "
+                         f"{f['fixed_tokens_mean']:.2f} | {f.get('fixed_by_input_mean', float('nan')):.2f} | {f['agreement_ar']:.3f} | {f['iteration_speedup']:.2f}x | "
                          f"{f.get('wall_speedup', float('nan')):.2f}x |")
     return "\n".join(lines)
 

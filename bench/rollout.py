@@ -7,7 +7,7 @@ import traceback
 
 import numpy as np
 
-DECODE_FIELDS = ("latency_s", "prefill_s", "tokens", "actions", "iterations", "fixed_tokens", "fast_forward", "converged",
+DECODE_FIELDS = ("latency_s", "prefill_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
                  "agreement_ar", "action_l1_ar")
 
 

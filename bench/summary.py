@@ -19,7 +19,11 @@ DEFINITIONS = """Metric definitions:
 - Hz = actions per chunk / policy latency (mean over calls); loop Hz = environment steps / episode wall time.
 - iterations = forward passes after prefill per chunk (ar: n-1, the first token comes from the prefill logits;
   Jacobi: including the confirming pass).
-- fixed = tokens per chunk that reach their final value while an earlier position is still wrong, and keep it.
+- fixed = tokens per chunk that reach their final value while an earlier position is still wrong, and keep it
+  (CLLM's stationary tokens; a chunk right after one pass has none).
+- fixed|in = tokens per chunk that reach their final value at a pass whose input had an earlier position wrong, and
+  keep it (predicted right "even if preceding tokens are incorrect", the seed's Section 5; includes fast-forwarded
+  tokens and counts a chunk right after one pass as n-1).
 - success = episodes whose success check held, with a 95% Wilson interval; subgoals = sub-goals reached per episode.
 - agreement = share of tokens equal to greedy AR's on the same prefix (only with --check-ar)."""
 
@@ -49,6 +53,7 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
                "tok_s_mean": tok.mean(), "tok_s_median": tok.median(), "tok_s_min": tok.min(), "tok_s_max": tok.max(),
                "hz": dd["hz"].mean(), "latency_ms_median": 1e3 * dd["latency_s"].median(),
                "iterations": dd["iterations"].mean(), "fixed_tokens": dd["fixed_tokens"].mean(),
+               "fixed_by_input": dd["fixed_by_input"].mean() if "fixed_by_input" in dd else math.nan,
                "success": k / n, "success_lo": lo, "success_hi": hi, "episodes": n,
                "subgoals": e["subgoals"].mean(), "loop_hz": e["loop_hz"].mean(), "errors": int(e["error"].notna().sum())}
         if "agreement_ar" in dd and dd["agreement_ar"].notna().any():
@@ -80,12 +85,12 @@ def _fmt(v, spec=".1f"):
 
 def to_markdown(t: pd.DataFrame) -> str:
     has_agree = "agreement_ar" in t
-    head = ["method", "model", "tok/s mean", "min", "max", "speedup", "Hz", "iterations", "fixed", "success [95% CI]",
+    head = ["method", "model", "tok/s mean", "min", "max", "speedup", "Hz", "iterations", "fixed", "fixed|in", "success [95% CI]",
             "subgoals", "episodes"] + (["agreement ar"] if has_agree else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.itertuples():
         cells = [r.method, r.model, _fmt(r.tok_s_mean), _fmt(r.tok_s_min), _fmt(r.tok_s_max), _fmt(r.speedup, ".2f") + "x",
-                 _fmt(r.hz), _fmt(r.iterations, ".2f"), _fmt(r.fixed_tokens, ".2f"),
+                 _fmt(r.hz), _fmt(r.iterations, ".2f"), _fmt(r.fixed_tokens, ".2f"), _fmt(r.fixed_by_input, ".2f"),
                  f"{100 * r.success:.1f} [{100 * r.success_lo:.1f}, {100 * r.success_hi:.1f}]", _fmt(r.subgoals, ".2f"),
                  str(r.episodes)]
         if has_agree:

@@ -62,6 +62,7 @@ class EpisodeTrace:
         r.log("decode/iterations", rr.Scalars(float(rec["iterations"])))
         r.log("decode/latency_ms", rr.Scalars(1e3 * rec["latency_s"]))
         r.log("decode/fixed_tokens", rr.Scalars(float(rec["fixed_tokens"])))
+        r.log("decode/fixed_by_input", rr.Scalars(float(rec.get("fixed_by_input", 0))))
         if rec.get("trajectory") is not None:
             r.log("decode/jacobi_trajectory", rr.Image(trajectory_image(rec["trajectory"], rec["iterations"])))
             r.log("decode/tokens", rr.Tensor(rec["trajectory"][: rec["iterations"] + 1],

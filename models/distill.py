@@ -105,10 +105,16 @@ def mixed_labels(fixed_point, gt, teacher_l1, delta_max: float, labels: str = "m
     return np.where((teacher_l1 > delta_max)[:, None], gt, fixed_point)
 
 
-def consistency_loss(student, prefix: dict, y_state: torch.Tensor, y_star: torch.Tensor) -> torch.Tensor:
-    """Eq. 5: sum over positions of KL(Q_sg(.|Y*_<i, x) || Q(.|Y_<i, x)), averaged over the batch."""
+TARGETS = ("student", "teacher")
+
+
+def consistency_loss(student, prefix: dict, y_state: torch.Tensor, y_star: torch.Tensor, teacher=None) -> torch.Tensor:
+    """Eq. 5: sum over positions of KL(Q_sg(.|Y*_<i, x) || Q(.|Y_<i, x)), averaged over the batch. With `teacher`
+    (not the seed's), the target is the frozen teacher's distribution given Y*_<i instead of the student's own, so
+    the fixed point the student converges to cannot drift away from the teacher's while L_C pulls every
+    intermediate state towards it."""
     with torch.no_grad():
-        target = F.log_softmax(student.forward_train(prefix, y_star), -1)
+        target = F.log_softmax((teacher if teacher is not None else student).forward_train(prefix, y_star), -1)
     logq = F.log_softmax(student.forward_train(prefix, y_star, action_inputs=y_state), -1)
     return F.kl_div(logq, target, log_target=True, reduction="none").sum(-1).sum(-1).mean()
 
@@ -134,10 +140,13 @@ def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, see
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
-                  resume: bool = False) -> dict:
+                  resume: bool = False, target: str = "student") -> dict:
     """Stage 2. With `state_path` and `save_every`, every `save_every` steps the training state is written, and
     `resume` continues from it bit for bit (the settings must match)."""
+    if target not in TARGETS:
+        raise ValueError(f"unknown consistency target {target!r}; valid: {', '.join(TARGETS)}")
     student, atok, itok, tcfg = load_checkpoint(teacher_path)
+    teacher = load_checkpoint(teacher_path)[0].eval() if target == "teacher" else None
     teacher_passes = mean_jacobi_passes(student, data, val_idx)
     delta_max = float(np.quantile(traj["teacher_l1"], delta_q))
     lab = torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"], delta_max, labels)).long()
@@ -151,6 +160,8 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     g = torch.Generator().manual_seed(seed)
     hyper = {"steps": steps, "batch": batch, "lr": lr, "w": w, "labels": labels, "consistency": consistency,
              "delta_quantile": delta_q, "teacher": str(teacher_path), "n_traj": int(len(lab))}
+    if target != "student":                       # only when set, so older training states still resume
+        hyper["target"] = target
     t0, history, start = time.time(), [], 0
     if resume:
         start, history, elapsed = load_train_state(state_path, student, opt, sched, g, hyper, seed)
@@ -164,7 +175,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         loss_c = torch.zeros(())
         if consistency:
             j = (torch.rand(batch, generator=g) * (passes[b] + 1).float()).long()     # a random row 0..passes
-            loss_c = consistency_loss(student, pre, traj_t[b, j], y_star[b])
+            loss_c = consistency_loss(student, pre, traj_t[b, j], y_star[b], teacher)
         loss = loss_c + w * loss_ar
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -184,7 +195,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     student_passes = mean_jacobi_passes(student, data, val_idx)
     record = {"kind": "student", "objective": "L_C + w L_AR (consistency distillation, mixed labels)",
               "teacher": str(teacher_path), "labels": labels, "w": w, "consistency": consistency,
-              "delta_max": delta_max, "delta_quantile": delta_q,
+              "consistency_target": target, "delta_max": delta_max, "delta_quantile": delta_q,
               "gt_label_share": float((traj["teacher_l1"] > delta_max).mean()) if labels == "mixed" else None,
               "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_rev(),
               "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
@@ -209,6 +220,8 @@ def main(argv=None):
     ap.add_argument("--w", type=float, default=1.0, help="weight of L_AR")
     ap.add_argument("--labels", choices=LABELS, default="mixed")
     ap.add_argument("--no-consistency", action="store_true", help="ablation: L_AR only")
+    ap.add_argument("--target", choices=TARGETS, default="student",
+                    help="L_C's target given Y*: the stop-gradient student (the seed's Eq. 5) or the frozen teacher")
     ap.add_argument("--delta-quantile", type=float, default=0.9,
                     help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
     ap.add_argument("--seed", type=int, default=0)
@@ -240,7 +253,7 @@ def main(argv=None):
                             a.delta_quantile, a.seed, {"trajectories": str(traj_path), "n_samples": len(traj["sample"]),
                                                        "teacher_mean_passes_train": float(traj["passes"].mean())},
                             state_path=Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt"),
-                            save_every=a.save_every, resume=a.resume)
+                            save_every=a.save_every, resume=a.resume, target=a.target)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
 
 

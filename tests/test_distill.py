@@ -32,6 +32,16 @@ def test_consistency_loss_zero_at_fixed_point_positive_elsewhere():
     assert consistency_loss(m, pre, y2, y_star).item() == 0.0
 
 
+def test_teacher_target_compares_with_the_frozen_teacher():
+    m = random_model("tiny", 0.3, seed=0)
+    other = random_model("tiny", 0.3, seed=5)
+    pre = random_prefix(m.cfg, 4)
+    y_star = torch.randint(0, 256, (4, m.tokens_per_chunk))
+    assert consistency_loss(m, pre, y_star.clone(), y_star, teacher=m).item() == pytest.approx(0.0, abs=1e-6)
+    # a student that differs from its teacher pays at the fixed point too: the target does not follow the student
+    assert consistency_loss(m, pre, y_star.clone(), y_star, teacher=other).item() > 0.0
+
+
 def test_mixed_labels_pick_demo_exactly_beyond_delta_max():
     fp = np.array([[1, 1], [2, 2], [3, 3], [4, 4]])
     gt = np.array([[9, 9], [8, 8], [7, 7], [6, 6]])
@@ -66,6 +76,9 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path):
                         labels="teacher", consistency=True, delta_q=0.9, seed=0, record_extra={})
     assert rec["val_jacobi_passes"]["teacher"] == pytest.approx(before)
     assert rec["val_jacobi_passes"]["student"] < 0.8 * before, rec["val_jacobi_passes"]
+    with pytest.raises(ValueError, match="valid: student, teacher"):
+        train_student(path, tmp_path / "s2", data, traj, idx, steps=1, batch=8, lr=1e-3, w=1.0, labels="teacher",
+                      consistency=True, delta_q=0.9, seed=0, record_extra={}, target="self")
 
 
 def test_trajectory_file_errors_and_resume(teacher, tmp_path):

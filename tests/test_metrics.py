@@ -54,3 +54,29 @@ def test_decode_metrics_without_trajectory_is_zero():
 def test_agreement_and_l1():
     assert agreement([[1, 2, 3, 4]], [[1, 2, 0, 4]]).tolist() == [0.75]
     assert np.isclose(action_l1(np.ones((1, 2, 3)), np.zeros((1, 2, 3)))[0], 1.0)
+
+
+def test_fixed_by_input_looks_at_the_pass_input():
+    # plain left to right: every token is reached from an all-correct input prefix -> none
+    t = traj([1, 9, 9, 9], [1, 2, 8, 8], [1, 2, 3, 7], [1, 2, 3, 4], [1, 2, 3, 4])
+    assert fixed_tokens(t, [4], by_input=True).tolist() == [0]
+    # right after one pass from a wrong guess: positions 1..3 were predicted with a wrong position before them in
+    # the input, but positions 2 and 3 only count for the input-based count (nothing is wrong in row 1)
+    t = traj([1, 9, 9, 9], [1, 2, 3, 4], [1, 2, 3, 4])
+    assert fixed_tokens(t, [2], by_input=True).tolist() == [2]
+    assert fixed_tokens(t, [2]).tolist() == [0]
+    # position 3 regained at pass 3 while position 2 of that pass's input is wrong -> counts by input only
+    t = traj([1, 9, 9, 9], [1, 7, 8, 4], [1, 2, 8, 5], [1, 2, 3, 4], [1, 2, 3, 4])
+    assert fixed_tokens(t, [4], by_input=True).tolist() == [1]
+    # the earlier example: both counts agree (2 and 3 reached at pass 1 while 1 is wrong in input and output)
+    t = traj([1, 9, 9, 9], [1, 7, 3, 4], [1, 2, 3, 4], [1, 2, 3, 4])
+    assert fixed_tokens(t, [3], by_input=True).tolist() == [2]
+
+
+def test_fixed_by_input_is_a_superset_on_real_jacobi():
+    from decoders.jacobi import decode_jacobi
+    from models.synthetic import random_model, random_prefix
+    model = random_model(seed=3)
+    res = decode_jacobi(model, model.prefill(random_prefix(model.cfg, batch=16, seed=3)), model.tokens_per_chunk, seed=0)
+    m = decode_metrics(res)
+    assert (m["fixed_by_input"] >= m["fixed_tokens"]).all()

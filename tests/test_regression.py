@@ -32,6 +32,8 @@ def test_deterministic_figures_match_baseline(figures):
         assert f["iterations_mean"] == pytest.approx(ref["iterations_mean"], abs=TOL), (suite, label, "iterations")
         assert f["iterations_max"] <= ref["iterations_max"] + 1, (suite, label, "max iterations")
         assert f["fixed_tokens_mean"] == pytest.approx(ref["fixed_tokens_mean"], abs=TOL), (suite, label, "fixed")
+        if "fixed_by_input_mean" in ref:
+            assert f["fixed_by_input_mean"] == pytest.approx(ref["fixed_by_input_mean"], abs=TOL), (suite, label, "fixed|in")
         assert f["agreement_ar"] == pytest.approx(ref["agreement_ar"], abs=0.01), (suite, label, "agreement")
 
 

@@ -50,7 +50,7 @@ def test_cli_two_tasks_two_episodes_with_trace_and_check_ar(tiny_ckpt, tmp_path)
     for col in ("suite", "task", "episode", "seed", "decoder", "sigma", "model", "success", "subgoals", "steps",
                 "wall_s", "error"):
         assert col in eps
-    for col in ("task", "episode", "step", "latency_s", "prefill_s", "tokens", "iterations", "fixed_tokens",
+    for col in ("task", "episode", "step", "latency_s", "prefill_s", "tokens", "iterations", "fixed_tokens", "fixed_by_input",
                 "fast_forward", "agreement_ar", "action_l1_ar"):
         assert col in decs
     assert (decs["agreement_ar"] == 1.0).all()          # Jacobi reproduces AR on every prefix of the run
@@ -67,7 +67,7 @@ def test_cli_two_tasks_two_episodes_with_trace_and_check_ar(tiny_ckpt, tmp_path)
     assert len(rrd) == 4
     paths = entity_paths(rrd[0])
     for p in ("/instruction", "/action", "/world/eef", "/world/eef_path", "/decode/iterations",
-              "/decode/latency_ms", "/decode/fixed_tokens", "/decode/jacobi_trajectory"):
+              "/decode/latency_ms", "/decode/fixed_tokens", "/decode/fixed_by_input", "/decode/jacobi_trajectory"):
         assert p in paths, (p, paths)
 
 
