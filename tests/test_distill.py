@@ -63,7 +63,8 @@ def teacher(tmp_path):
     return path, m, tok
 
 
-def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path):
+@pytest.mark.parametrize("target", ["student", "teacher"])
+def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path, target):
     path, m, tok = teacher
     data = synthetic_data(m.cfg, 96)
     gt = torch.as_tensor(tok.encode(data["actions"]).reshape(96, -1))
@@ -73,7 +74,8 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path):
     assert traj["trajectory"].shape == (96, m.tokens_per_chunk + 2, m.tokens_per_chunk)
     before = mean_jacobi_passes(m, data, idx)
     rec = train_student(path, tmp_path / "student", data, traj, idx, steps=150, batch=32, lr=3e-3, w=1.0,
-                        labels="teacher", consistency=True, delta_q=0.9, seed=0, record_extra={})
+                        labels="teacher", consistency=True, delta_q=0.9, seed=0, record_extra={}, target=target)
+    assert rec["consistency_target"] == target
     assert rec["val_jacobi_passes"]["teacher"] == pytest.approx(before)
     assert rec["val_jacobi_passes"]["student"] < 0.8 * before, rec["val_jacobi_passes"]
     with pytest.raises(ValueError, match="valid: student, teacher"):
