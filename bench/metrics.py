@@ -32,19 +32,26 @@ def token_masks(tr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return correct, kept, earlier_wrong
 
 
-def fixed_tokens(trajectory, passes, by_input: bool = False) -> np.ndarray:
-    """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed-token counts; the final value is row `passes`.
-    `by_input`: look for the earlier wrong position in the pass's input row instead of its output row."""
+def fixed_counts(trajectory, passes) -> tuple[np.ndarray, np.ndarray]:
+    """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed tokens and (B,) fixed by input; the final value is row
+    `passes`."""
     traj, passes = _np(trajectory), _np(passes)
-    out = np.zeros(len(traj), dtype=np.int64)
+    same_row, by_input = np.zeros(len(traj), dtype=np.int64), np.zeros(len(traj), dtype=np.int64)
     for b, (tr, p) in enumerate(zip(traj, passes)):
         if p == 0:
             continue
         tr = tr[: p + 1]
         _, kept, earlier_wrong = token_masks(tr)
         t_reach = np.argmax(kept[1:], axis=0) + 1                      # first pass from which it stays final
-        out[b] = int(earlier_wrong[t_reach - int(by_input), np.arange(tr.shape[1])].sum())
-    return out
+        pos = np.arange(tr.shape[1])
+        same_row[b] = int(earlier_wrong[t_reach, pos].sum())
+        by_input[b] = int(earlier_wrong[t_reach - 1, pos].sum())        # row t-1 is pass t's input
+    return same_row, by_input
+
+
+def fixed_tokens(trajectory, passes, by_input: bool = False) -> np.ndarray:
+    """Fixed-token counts; `by_input`: look for the earlier wrong position in the pass's input row instead."""
+    return fixed_counts(trajectory, passes)[int(by_input)]
 
 
 def correct_prefix(trajectory, passes) -> list[np.ndarray]:
@@ -79,6 +86,6 @@ def decode_metrics(result) -> dict[str, np.ndarray]:
     if result.trajectory is None:
         zeros = np.zeros_like(passes)
         return {"iterations": passes, "fixed_tokens": zeros, "fixed_by_input": zeros, "fast_forward": zeros}
-    return {"iterations": passes, "fixed_tokens": fixed_tokens(result.trajectory, passes),
-            "fixed_by_input": fixed_tokens(result.trajectory, passes, by_input=True),
+    fixed, fixed_in = fixed_counts(result.trajectory, passes)
+    return {"iterations": passes, "fixed_tokens": fixed, "fixed_by_input": fixed_in,
             "fast_forward": fast_forward(result.trajectory, passes)}
