@@ -6,9 +6,9 @@
   it to the end (CLLM's stationary tokens). The initial guess (row 0) does not count as reaching a value.
 - fixed by input: positions that reach their final value at a pass whose *input* (the previous row) still had an
   earlier position wrong, and keep it: tokens predicted right "even if preceding tokens are incorrect" (the seed's
-  Section 5 wording). For converged Jacobi a superset of the fixed tokens above (its correct prefix only grows); unlike them it also
-  counts the tokens a pass fast-forwards and a chunk that is right after one pass (n-1, less chance matches of the
-  guess), where the count above gives 0 because nothing is wrong any more in the row that holds them.
+  Section 5 wording). For converged Jacobi a superset of the fixed tokens above (its correct prefix only grows).
+  Unlike them it counts fast-forwarded tokens, and a chunk right after one pass as n-2 (the first token is in place
+  from the prefill; less chance matches of the guess), where the count above gives 0.
 - fast-forward: tokens gained by the correct prefix beyond one per pass, summed over passes.
 - agreement with AR: share of output tokens equal to greedy AR's on the same prefix; action L1 to AR's action.
 """

@@ -23,7 +23,7 @@ DEFINITIONS = """Metric definitions:
   (CLLM's stationary tokens; a chunk right after one pass has none).
 - fixed|in = tokens per chunk that reach their final value at a pass whose input had an earlier position wrong, and
   keep it (predicted right "even if preceding tokens are incorrect", the seed's Section 5; includes fast-forwarded
-  tokens and counts a chunk right after one pass as n-1).
+  tokens and counts a chunk right after one pass as n-2, the first token coming from the prefill).
 - success = episodes whose success check held, with a 95% Wilson interval; subgoals = sub-goals reached per episode.
 - agreement = share of tokens equal to greedy AR's on the same prefix (only with --check-ar)."""
 
