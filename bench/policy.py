@@ -29,14 +29,18 @@ class Policy(Protocol):
 class TokenPolicy:
     """A token model decoded by a registered decoder. Latency covers the whole act() call: observation encoding,
     prefill, decoding and detokenizing. `check_ar` also decodes greedily with AR on the same prefix (outside the
-    timed region) and records agreement and action L1."""
+    timed region) and records agreement and action L1. `execute` returns only the first `execute` actions of each
+    decoded chunk (receding horizon: the next call sees the state after them); None returns the whole chunk."""
 
     def __init__(self, model, action_tok, instr_tok, decoder: str, options: dict | None = None,
-                 check_ar: bool = False, seed: int = 0, name: str | None = None):
+                 check_ar: bool = False, seed: int = 0, name: str | None = None, execute: int | None = None):
+        if execute is not None and not 1 <= execute <= model.cfg.chunk:
+            raise ValueError(f"execute={execute}: a policy can execute 1..{model.cfg.chunk} actions of its "
+                             f"{model.cfg.chunk}-step chunk")
         self.model, self.action_tok, self.instr_tok = model, action_tok, instr_tok
         self.decoder = get_decoder(decoder)
         self.options = self.decoder.resolve(model, **(options or {}))
-        self.check_ar, self.seed = check_ar, seed
+        self.check_ar, self.seed, self.execute = check_ar, seed, execute
         self.name = name or decoder
         self.needs_image = bool(model.cfg.image_size)
         self.keys = [k for k, on in (("state", model.cfg.state_dim), ("proprio", model.cfg.proprio_dim),
@@ -61,7 +65,7 @@ class TokenPolicy:
             if k in batch:
                 batch[k] = pad_features(batch[k], width)        # as in training (models/data.py)
         if self.model.cfg.prev_action:
-            # the runner executes whole chunks, so the previous action is the last one this policy returned
+            # the runner executes every action act() returns, so the previous action is the last one returned
             batch["prev_action"] = self._prev[None]
         prefix = to_prefix(batch)
         opts = dict(self.options)
@@ -69,6 +73,8 @@ class TokenPolicy:
             opts["seed"] = (self._salt + self._calls) % 2**31
         res, prefill_s, decode_s = self.decoder.run(self.model, prefix, validate=False, **opts)
         actions = tokens_to_actions(self.action_tok, res.tokens, self.model.cfg.action_dim)[0]
+        if self.execute is not None:
+            actions = actions[:self.execute]
         latency = time.perf_counter() - t0
         m = {k: int(v[0]) for k, v in decode_metrics(res).items()}
         self.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s,
@@ -78,7 +84,7 @@ class TokenPolicy:
                      "trajectory": None if res.trajectory is None else res.trajectory[0].numpy()}
         if self.check_ar:
             ar, _, _ = get_decoder("ar").run(self.model, prefix)
-            ar_actions = tokens_to_actions(self.action_tok, ar.tokens, self.model.cfg.action_dim)
+            ar_actions = tokens_to_actions(self.action_tok, ar.tokens, self.model.cfg.action_dim)[:, :len(actions)]
             self.last["agreement_ar"] = float(agreement(res.tokens, ar.tokens)[0])
             self.last["action_l1_ar"] = float(action_l1(actions[None], ar_actions)[0])
         self._calls += 1

@@ -34,7 +34,7 @@ def _init_worker(cfg: dict) -> None:
     _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, warm=set())
 
 
-def build_policy(method, suite, check_ar: bool, seed: int):
+def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None):
     from .policy import ExpertPolicy, RandomPolicy, TokenPolicy
     if method.policy == "expert":
         return ExpertPolicy()
@@ -44,7 +44,7 @@ def build_policy(method, suite, check_ar: bool, seed: int):
     model, atok, itok, _ = load_checkpoint(checkpoint_path(suite.name, method.model), suite=suite.name,
                                            action_dim=suite.action_dim)
     return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
-                       name=method.label)
+                       name=method.label, execute=execute)
 
 
 def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
@@ -56,7 +56,7 @@ def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
     if task_name not in _W["envs"]:
         _W["envs"][task_name] = task.make_env()
     if mi not in _W["policies"]:
-        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"])
+        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"], cfg.get("execute"))
     policy, env = _W["policies"][mi], _W["envs"][task_name]
     seed = suite.seed(task_name, "eval", episode)
     trace = None
@@ -122,6 +122,9 @@ def parse_args(argv):
     ap.add_argument("--workers", type=int, default=0, help="parallel episode processes (0 = all cores)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads per worker (1: several threads per process oversubscribe a loaded machine)")
+    ap.add_argument("--execute", type=int, metavar="K",
+                    help="execute only the first K actions of each decoded chunk, then decode again (receding "
+                         "horizon; default: the whole chunk, as the seed)")
     ap.add_argument("--trace", action="store_true", help="write one Rerun .rrd per episode")
     ap.add_argument("--check-ar", action="store_true", help="also decode with AR on every prefix (agreement, L1)")
     ap.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
@@ -163,6 +166,8 @@ def main(argv=None) -> int:
             suite.seed(t, "eval", a.first_episode)
             suite.seed(t, "eval", a.first_episode + a.episodes - 1)
         methods = resolve_methods(a)
+        if a.execute is not None:
+            check_execute(a.suite, methods, a.execute)
     except (KeyError, ValueError, FileNotFoundError) as e:
         print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
         return 2
@@ -175,17 +180,19 @@ def main(argv=None) -> int:
     workers = a.workers or os.cpu_count() or 1
     config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
               "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
-              "workers": workers, "threads_per_worker": a.threads, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
+              "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
     meta_path = out / "meta.json"
     if a.resume and meta_path.exists():
         old = json.loads(meta_path.read_text())["config"]
-        if old["suite"] != a.suite or old["methods"] != config["methods"]:
-            print(f"error: --resume with another suite or method list than the run in {out} "
-                  f"(was {old['suite']}: {old['methods']})", file=sys.stderr)
+        if old["suite"] != a.suite or old["methods"] != config["methods"] or old.get("execute") != a.execute:
+            print(f"error: --resume with another suite, method list or --execute than the run in {out} "
+                  f"(was {old['suite']}: {old['methods']}, execute {old.get('execute')})", file=sys.stderr)
             return 2
     journal = Journal(out)
     done = journal.done()
-    jobs = [(mi, t, e) for t in tasks for e in range(a.first_episode, a.first_episode + a.episodes)
+    # episode-major: an interrupted run holds about as many episodes of every task for every method (a valid, smaller
+    # paired comparison), not the first tasks only
+    jobs = [(mi, t, e) for e in range(a.first_episode, a.first_episode + a.episodes) for t in tasks
             for mi, m in enumerate(methods) if (m.label, t, e) not in done]
     meta = {"config": config, "environment": environment(threads=a.threads),
             "seeds": {t: [suite.seed(t, "eval", e) for e in range(a.first_episode, a.first_episode + a.episodes)]
@@ -234,6 +241,16 @@ def _execute(jobs, wcfg, workers, journal) -> None:
             if n % 50 == 0:
                 journal.compact()
     bar.close()
+
+
+def check_execute(suite: str, methods, k: int) -> None:
+    """--execute K must fit every token method's chunk; checked before any episode runs."""
+    for m in methods:
+        if m.policy != "token":
+            continue
+        chunk = json.loads((checkpoint_path(suite, m.model) / "config.json").read_text())["model"]["chunk"]
+        if not 1 <= k <= chunk:
+            raise ValueError(f"--execute {k}: method {m.label} decodes {chunk}-step chunks; valid 1..{chunk}")
 
 
 def _model_record(suite: str, m) -> dict:

@@ -16,7 +16,8 @@ DEFINITIONS = """Metric definitions:
 - tok/s = action tokens per chunk / policy latency: mean, median, min and max over all calls.
 - speedup = mean tok/s of the method / mean tok/s of ar on the teacher (or, without it, the run's first ar row), same
   machine, same run.
-- Hz = actions per chunk / policy latency (mean over calls); loop Hz = environment steps / episode wall time.
+- Hz = actions executed per call / policy latency (mean over calls; the whole chunk unless --execute K); loop Hz =
+  environment steps / episode wall time.
 - iterations = forward passes after prefill per chunk (ar: n-1, the first token comes from the prefill logits;
   Jacobi: including the confirming pass).
 - fixed = tokens per chunk that reach their final value while an earlier position is still wrong, and keep it
@@ -204,7 +205,8 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
     tt.to_csv(out / "summary_tasks.csv", index=False)
     c = meta["config"]
     text = "\n\n".join([
-        f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)",
+        f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)"
+        + (f", executing the first {c['execute']} action(s) of each chunk" if c.get("execute") else ""),
         to_markdown(t), "Success per task, % [95% CI]:", task_markdown(tt), DEFINITIONS, footer(meta["environment"], c.get("threads_per_worker"))])
     (out / "summary.md").write_text(text + "\n")
     grid = exit_point_markdown(t)

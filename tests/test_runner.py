@@ -117,6 +117,21 @@ def test_resume_after_interrupt_gives_same_episode_set(tiny_ckpt, tmp_path):
     assert len(decs) == len(pd.read_parquet(ref / "decodes.parquet"))
 
 
+def test_execute_k_steps_k_actions_per_call_and_is_recorded(tiny_ckpt, tmp_path):
+    out = tmp_path / "exec1"
+    assert run(["--decoder", "jacobi", "--model", str(tiny_ckpt), "--tasks", "reach", "--episodes", "1",
+                "--execute", "1", "--check-ar", "--out", str(out)]) == 0
+    eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+    assert len(decs) == eps["steps"].iloc[0]                    # one decode per environment step
+    assert (decs["actions"] == 1).all() and (decs["tokens"] == 16).all()   # the whole chunk is still decoded
+    assert decs["step"].tolist() == list(range(len(decs)))
+    assert (decs["action_l1_ar"] == 0.0).all()
+    assert json.loads((out / "meta.json").read_text())["config"]["execute"] == 1
+    assert "executing the first 1 action(s) of each chunk" in (out / "summary.md").read_text()
+    assert run(["--decoder", "jacobi", "--model", str(tiny_ckpt), "--tasks", "reach", "--episodes", "1",
+                "--execute", "2", "--out", str(out), "--resume"]) == 2      # another horizon is another run
+
+
 def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeypatch):
     from bench import policy as policy_mod
     real_act = policy_mod.TokenPolicy.act
@@ -149,6 +164,8 @@ def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeyp
     (["--methods", "early_exit(sigma=0)@teacher"], "positive integer"),
     (["--methods", "ar@teacher", "ar@teacher"], "names a method twice"),
     (["--methods", "ar@teacher", "--preset", "bench"], "not both"),
+    (["--decoder", "ar", "--execute", "5"], "decodes 4-step chunks; valid 1..4"),
+    (["--decoder", "ar", "--execute", "0"], "decodes 4-step chunks; valid 1..4"),
 ])
 def test_clear_errors(args, needle, capsys):
     rc = bench_run.main(["--workers", "1", *args])
