@@ -43,8 +43,8 @@ class TokenPolicy:
         self.check_ar, self.seed, self.execute = check_ar, seed, execute
         self.name = name or decoder
         self.needs_image = bool(model.cfg.image_size)
-        self.keys = [k for k, on in (("state", model.cfg.state_dim), ("proprio", model.cfg.proprio_dim),
-                                     ("image", model.cfg.image_size)) if on]
+        self.keys = [k for k, on in (("state", model.cfg.state_dim), ("objects", model.cfg.object_slots),
+                                     ("proprio", model.cfg.proprio_dim), ("image", model.cfg.image_size)) if on]
         self.last, self._instr, self._salt, self._calls = None, None, 0, 0
         self._prev = np.zeros(model.cfg.action_dim, dtype=np.float32)   # the action executed before this call
 

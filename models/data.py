@@ -7,7 +7,7 @@ import torch
 
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 
-PREFIX_KEYS = ("state", "proprio", "image", "prev_action")
+PREFIX_KEYS = ("state", "objects", "proprio", "image", "prev_action")
 
 
 def chunk_actions(actions: np.ndarray, chunk: int) -> np.ndarray:

@@ -35,6 +35,9 @@ def random_prefix(cfg: ModelConfig, batch: int, seed: int = 0) -> dict[str, torc
     pre = {"instruction": torch.randint(0, cfg.instr_vocab, (batch, cfg.instr_len), generator=g)}
     if cfg.state_dim:
         pre["state"] = torch.randn(batch, cfg.state_dim, generator=g)
+    if cfg.object_slots:
+        kinds = torch.randint(0, cfg.object_kinds, (batch, cfg.object_slots, 1), generator=g).float()
+        pre["objects"] = torch.cat([kinds, torch.randn(batch, cfg.object_slots, cfg.object_cols, generator=g)], -1)
     if cfg.image_size:
         pre["image"] = torch.randint(0, 256, (batch, cfg.image_size, cfg.image_size, 3), generator=g,
                                      dtype=torch.uint8)

@@ -36,6 +36,11 @@ SUITE_CONFIGS = {
     # (ModelConfig.prev_action, `--obs state,proprio,prev_action`) was tried against that and is kept as an option.
     ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=10000,
                                    batch=128, lr=1e-3, out="teacher_state"),
+    # One perception token per object (env.object_rows: kind, pose, pose - hand, joint) instead of an MLP of the
+    # whole state vector: the README's next lever for the pick-and-place tasks, where the state teacher closes on
+    # the wrong object or in the air once off the demonstrations' states. Same budget as "state".
+    ("libero_long", "objects"): dict(obs_keys=("objects", "proprio"), steps=10000, batch=128, lr=1e-3,
+                                     out="teacher_objects"),
 }
 
 
@@ -55,6 +60,8 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
                       proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
                       prev_action="prev_action" in obs_keys,
+                      object_slots=samples["objects"].shape[1] if "objects" in obs_keys else 0,
+                      object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0)
     model = TokenModel(cfg)
     with torch.no_grad():  # observation normalisation is part of the model (saved with the weights)
@@ -63,6 +70,11 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                 x = torch.as_tensor(samples[k], dtype=torch.float64)
                 getattr(model, f"{k}_mean").copy_(x.mean(0))
                 getattr(model, f"{k}_std").copy_(x.std(0).clamp_min(1e-3))
+        if "objects" in obs_keys:                    # over the occupied slots only (kind index > 0)
+            o = torch.as_tensor(samples["objects"], dtype=torch.float64)
+            x = o[o[..., 0] > 0][:, 1:]
+            model.objects_mean.copy_(x.mean(0))
+            model.objects_std.copy_(x.std(0).clamp_min(1e-3))
     return model
 
 

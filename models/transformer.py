@@ -1,7 +1,8 @@
 """The transformer token model: a small decoder-only VLA that implements the TokenModel contract (DESIGN.md).
 
 Sequence layout (every prefix in a batch has the same length, so batches need no padding masks):
-    [instruction words (instr_len)] [perception: state tokens, image patches] [proprio (0 or 1)] [action tokens ...]
+    [instruction words (instr_len)] [perception: state tokens, object tokens, image patches] [proprio (0 or 1)]
+    [action tokens ...]
 The last prefix position predicts the first action token; action token i predicts token i+1.
 
 Positions are learned absolute embeddings added at the input, so a token keeps its original position even after
@@ -35,6 +36,11 @@ class ModelConfig:
     state_chunk: int = 3
     state_encoder: str = "chunk"   # chunk: one token per state_chunk values; mlp: an MLP of the whole state -> state_tokens
     state_tokens: int = 8
+    # per-object perception: one token per row of obs["objects"] (object_slots rows of 1 + object_cols values: a kind
+    # index, then the object's numbers), embedded as kind + slot + a projection of the numbers
+    object_slots: int = 0
+    object_cols: int = 0
+    object_kinds: int = 64
     image_size: int = 0            # square RGB camera image; 0 = no camera
     patch: int = 8
     proprio_dim: int = 0
@@ -60,7 +66,7 @@ class ModelConfig:
     @property
     def perception(self) -> slice:
         """Prefix positions holding perception tokens (what FastV may prune)."""
-        return slice(self.instr_len, self.instr_len + self.n_state_tokens + self.n_image_tokens)
+        return slice(self.instr_len, self.instr_len + self.n_state_tokens + self.object_slots + self.n_image_tokens)
 
     @property
     def prefix_len(self) -> int:
@@ -154,6 +160,13 @@ class TokenModel(nn.Module):
                 self.state_b = nn.Parameter(torch.zeros(cfg.n_state_tokens, d))
             self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
             self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        if cfg.object_slots:
+            # The kind embedding lets an instruction word find its object by attention, whichever slot it sits in.
+            self.object_in = nn.Linear(cfg.object_cols, d)
+            self.object_kind = nn.Embedding(cfg.object_kinds, d)
+            self.object_slot = nn.Parameter(torch.zeros(cfg.object_slots, d))
+            self.register_buffer("objects_mean", torch.zeros(cfg.object_cols))
+            self.register_buffer("objects_std", torch.ones(cfg.object_cols))
         if cfg.image_size:
             self.patch_in = nn.Linear(3 * cfg.patch * cfg.patch, d)
         if cfg.prev_action and not cfg.proprio_dim:
@@ -260,6 +273,15 @@ class TokenModel(nn.Module):
                 pad = c.n_state_tokens * c.state_chunk - c.state_dim
                 s = F.pad(s, (0, pad)).view(s.shape[0], c.n_state_tokens, c.state_chunk)
                 parts.append(torch.einsum("btc,tcd->btd", s, self.state_w) + self.state_b)
+        if c.object_slots:
+            o = prefix["objects"].to(dt)                                 # (B, slots, 1 + cols)
+            if o.shape[1:] != (c.object_slots, 1 + c.object_cols):
+                raise ValueError(f"objects is {tuple(o.shape[1:])}, model expects ({c.object_slots}, {1 + c.object_cols})")
+            kind = o[..., 0].long()
+            if kind.min() < 0 or kind.max() >= c.object_kinds:
+                raise ValueError(f"object kind index outside 0..{c.object_kinds - 1}")
+            x = (o[..., 1:] - self.objects_mean) / self.objects_std
+            parts.append(self.object_in(x) + self.object_kind(kind) + self.object_slot)
         if c.image_size:
             img = prefix["image"]                                        # (B, H, W, 3) uint8
             B, p = img.shape[0], c.patch

@@ -87,7 +87,7 @@ def test_lazy_image():
     assert copy["image"].shape == (64, 64, 3)
     import pickle
     plain = pickle.loads(pickle.dumps(obs))                              # pickles as a plain dict
-    assert type(plain) is dict and set(plain) == {"state", "proprio", "eef_pos", "image"}
+    assert type(plain) is dict and set(plain) == {"state", "objects", "proprio", "eef_pos", "image"}
     obs2, _, _, _, info = env.step(np.zeros(7))
     assert {"success", "subgoals"} <= set(info)
     ref2 = env.render_obs_image()                                        # obs2's state, rendered eagerly
@@ -328,6 +328,24 @@ def test_state_layout_ends_with_object_to_eef_and_old_files_upgrade(tmp_path):
         np.testing.assert_allclose(f["data/demo_0/obs/state"][0], st, atol=1e-6)
 
 
+def test_object_rows_regroup_the_state_per_object():
+    from suites.libero_long.env import OBJECT_COLS
+    from suites.libero_long.tasks import KINDS, MAX_ITEMS, TASKS_BY_NAME
+    name = "put_cube_in_drawer_and_close"
+    env = env_for(name)
+    obs, _ = env.reset(seed=SUITE.seed(name, "eval", 3))
+    items = TASKS_BY_NAME[name].items
+    n, rows, st = len(items), obs["objects"], obs["state"]
+    assert rows.shape == (MAX_ITEMS, OBJECT_COLS) and n < MAX_ITEMS and (rows[n:] == 0).all()
+    assert [KINDS[int(k)] for k in rows[:n, 0]] == [it.kind for it in items]
+    np.testing.assert_allclose(rows[:n, 1:8], st[:7 * n].reshape(n, 7), atol=1e-6)
+    np.testing.assert_allclose(rows[:n, 8:11], st[-3 * n:].reshape(n, 3), atol=1e-6)
+    joint = [i for i, it in enumerate(items) if it.kind == "cabinet"]
+    assert rows[:n, 12].tolist() == [1.0 if i in joint else 0.0 for i in range(n)]
+    np.testing.assert_allclose(rows[joint, 11], st[7 * n:7 * n + 1], atol=1e-6)
+    assert env.observation_space["objects"].contains(rows)
+
+
 def test_collect_without_images_records_low_dim_only(tmp_path):
     import h5py
     from suites.collect import collect, load_demos
@@ -335,8 +353,19 @@ def test_collect_without_images_records_low_dim_only(tmp_path):
     summary = collect("libero_long", [name], 1, out, progress=False, images=False)
     assert summary[name]["successes"] == 1
     demo = load_demos(out)[0]
-    assert "image" not in demo["obs"] and {"state", "proprio"} <= set(demo["obs"])
+    assert "image" not in demo["obs"] and {"state", "objects", "proprio"} <= set(demo["obs"])
     with h5py.File(out, "r") as f:
         assert not f["data"].attrs["images"]
+    # the per-object config trains on such a file (a few steps: the pipeline, not the policy)
+    import json
+    from models import train
+    from suites.libero_long.env import OBJECT_COLS
+    from suites.libero_long.tasks import MAX_ITEMS
+    ck = tmp_path / "obj"
+    train.main(["--suite", "libero_long", "--config", "objects", "--data", str(out), "--out", str(ck), "--d-model",
+                "32", "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "3", "--eval-every", "3",
+                "--save-every", "0", "--threads", "1", "--val-share", "0"])
+    cfg = json.loads((ck / "config.json").read_text())["model"]
+    assert (cfg["object_slots"], cfg["object_cols"], cfg["state_dim"]) == (MAX_ITEMS, OBJECT_COLS - 1, 0)
     with pytest.raises(ValueError, match="without camera images"):
         collect("libero_long", [name], 2, out, progress=False)

@@ -113,6 +113,41 @@ def test_prev_action_model_uses_it_and_policy_feeds_its_last_action():
     assert np.allclose(seen[1][0].numpy(), first[-1])              # then the last action of the previous chunk
 
 
+def test_object_tokens_reach_the_logits_and_are_checked():
+    import numpy as np
+    import torch
+    from bench.policy import TokenPolicy
+    from decoders import get_decoder
+    from models.synthetic import random_model, random_prefix
+    from models.tokenizers import ActionTokenizer, InstructionTokenizer
+    model = random_model("tiny", weight_std=0.2, state_dim=0, object_slots=6, object_cols=12)
+    c = model.cfg
+    assert c.perception == slice(c.instr_len, c.instr_len + 6) and c.prefix_len == c.instr_len + 7
+    pre = random_prefix(c, 3)
+    base = model.prefill(pre)[0]
+    moved = pre["objects"].clone()
+    moved[:, 2, 1:4] += 0.5                                   # one object's position
+    assert not torch.allclose(base, model.prefill({**pre, "objects": moved})[0])
+    other = pre["objects"].clone()
+    other[:, 2, 0] = (other[:, 2, 0] + 1) % c.object_kinds   # the same numbers, another kind of object
+    assert not torch.allclose(base, model.prefill({**pre, "objects": other})[0])
+    ar, _, _ = get_decoder("ar").run(model, pre)
+    jac, _, _ = get_decoder("jacobi").run(model, pre)
+    assert torch.equal(ar.tokens, jac.tokens)                 # the decoders do not care which perception it is
+    with pytest.raises(ValueError, match=r"objects is \(5, 13\), model expects \(6, 13\)"):
+        model.prefill({**pre, "objects": pre["objects"][:, :5]})
+    bad = pre["objects"].clone()
+    bad[0, 0, 0] = c.object_kinds
+    with pytest.raises(ValueError, match="object kind index outside 0..63"):
+        model.prefill({**pre, "objects": bad})
+    atok = ActionTokenizer.fit(np.random.default_rng(0).uniform(-1, 1, (200, 7)), binary_dims=(6,))
+    policy = TokenPolicy(model, atok, InstructionTokenizer(max_len=c.instr_len), "ar")
+    assert policy.keys == ["objects", "proprio"]
+    policy.reset(type("T", (), {"name": "t", "instruction": "do it"})())
+    obs = {"objects": pre["objects"][0].numpy(), "proprio": np.zeros(c.proprio_dim, np.float32)}
+    assert policy.act(obs).shape == (c.chunk, c.action_dim)
+
+
 def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_files, tmp_path):
     common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "0"]
     train.main([*common, "--out", str(tmp_path / "a")])

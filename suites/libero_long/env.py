@@ -20,7 +20,10 @@ import numpy as np
 
 from .predicates import evaluate
 from .scene import LongHorizonScene
+from .tasks import KINDS, MAX_ITEMS
 from . import objects as O
+
+OBJECT_COLS = 13       # kind index, pos(3), quat wxyz(4), pos - eef(3), joint, has_joint
 
 logging.getLogger("robosuite").setLevel(logging.ERROR)
 for _h in logging.getLogger("robosuite").handlers:
@@ -138,6 +141,7 @@ class LiberoLongEnv(gym.Env):
         self._rng = np.random.default_rng()
         n_state = 10 * len(self.items) + len(self.scene.art_qpos)
         spaces = {"state": gym.spaces.Box(-np.inf, np.inf, (n_state,), np.float32),
+                  "objects": gym.spaces.Box(-np.inf, np.inf, (MAX_ITEMS, OBJECT_COLS), np.float32),
                   "proprio": gym.spaces.Box(-np.inf, np.inf, (9,), np.float32),
                   "eef_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)}
         if use_image:
@@ -211,10 +215,25 @@ class LiberoLongEnv(gym.Env):
         base = np.concatenate(parts).astype(np.float32)
         return with_object_to_eef(base, np.asarray(self._raw["robot0_eef_pos"], np.float32), len(self.items))
 
+    def object_rows(self) -> np.ndarray:
+        """(MAX_ITEMS, OBJECT_COLS): the numbers of `state_vector`, one row per item in task order (the rest zero):
+        [kind index into tasks.KINDS, pos(3), quat wxyz(4), pos - eef(3), joint, has_joint]. For per-object
+        perception tokens: a policy attends to one object's row instead of unpicking a mixed vector."""
+        d, eef = self._d, np.asarray(self._raw["robot0_eef_pos"], np.float32)
+        rows = np.zeros((MAX_ITEMS, OBJECT_COLS), np.float32)
+        for i, it in enumerate(self.items):
+            b = self.scene.body_ids[it.name]
+            rows[i, 0] = KINDS.index(it.kind)
+            rows[i, 1:4], rows[i, 4:8] = d.xpos[b], d.xquat[b]
+            rows[i, 8:11] = d.xpos[b] - eef
+            if it.name in self.scene.art_qpos:
+                rows[i, 11:13] = self.scene.joint(it.name), 1.0
+        return rows
+
     def _obs(self):
         r = self._raw
         eef = np.asarray(r["robot0_eef_pos"], dtype=np.float32)
-        data = {"state": self.state_vector(), "eef_pos": eef,
+        data = {"state": self.state_vector(), "objects": self.object_rows(), "eef_pos": eef,
                 "proprio": np.concatenate([eef, r["robot0_eef_quat"], r["robot0_gripper_qpos"]]).astype(np.float32)}
         if self.use_image and self.render_every_step:
             data["image"] = self.render_obs_image()

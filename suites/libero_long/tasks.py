@@ -110,3 +110,7 @@ TASKS = [
              ("lemon", "green_cube")),
 ]
 TASKS_BY_NAME = {t.name: t for t in TASKS}
+# Per-object observation rows (env.object_rows): one slot per item of the largest task, and a kind index per item
+# kind (0 = empty slot), fixed for the suite so that one model reads every task.
+KINDS = ("",) + tuple(sorted({it.kind for t in TASKS for it in t.items}))
+MAX_ITEMS = max(len(t.items) for t in TASKS)
