@@ -26,6 +26,12 @@ class Policy(Protocol):
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
 
 
+def check_execute(k: int, chunk: int, who: str) -> None:
+    """An execution horizon K must lie in 1..chunk (the actions one decode yields)."""
+    if not 1 <= k <= chunk:
+        raise ValueError(f"--execute {k}: method {who} decodes {chunk}-step chunks; valid 1..{chunk}")
+
+
 class TokenPolicy:
     """A token model decoded by a registered decoder. Latency covers the whole act() call: observation encoding,
     prefill, decoding and detokenizing. `check_ar` also decodes greedily with AR on the same prefix (outside the
@@ -34,9 +40,8 @@ class TokenPolicy:
 
     def __init__(self, model, action_tok, instr_tok, decoder: str, options: dict | None = None,
                  check_ar: bool = False, seed: int = 0, name: str | None = None, execute: int | None = None):
-        if execute is not None and not 1 <= execute <= model.cfg.chunk:
-            raise ValueError(f"execute={execute}: a policy can execute 1..{model.cfg.chunk} actions of its "
-                             f"{model.cfg.chunk}-step chunk")
+        if execute is not None:
+            check_execute(execute, model.cfg.chunk, name or decoder)
         self.model, self.action_tok, self.instr_tok = model, action_tok, instr_tok
         self.decoder = get_decoder(decoder)
         self.options = self.decoder.resolve(model, **(options or {}))

@@ -244,13 +244,12 @@ def _execute(jobs, wcfg, workers, journal) -> None:
 
 
 def check_execute(suite: str, methods, k: int) -> None:
-    """--execute K must fit every token method's chunk; checked before any episode runs."""
+    """--execute K must fit every token method's chunk; checked before any episode runs (the policy's own check,
+    read from each checkpoint's config without loading its weights)."""
+    from .policy import check_execute as check
     for m in methods:
-        if m.policy != "token":
-            continue
-        chunk = json.loads((checkpoint_path(suite, m.model) / "config.json").read_text())["model"]["chunk"]
-        if not 1 <= k <= chunk:
-            raise ValueError(f"--execute {k}: method {m.label} decodes {chunk}-step chunks; valid 1..{chunk}")
+        if m.policy == "token":
+            check(k, json.loads((checkpoint_path(suite, m.model) / "config.json").read_text())["model"]["chunk"], m.label)
 
 
 def _model_record(suite: str, m) -> dict:

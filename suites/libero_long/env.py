@@ -139,6 +139,7 @@ class LiberoLongEnv(gym.Env):
         self._fixture_poses = (np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros((0, 4)))
         self._t = 0
         self._rng = np.random.default_rng()
+        self._kind_index = [KINDS.index(it.kind) for it in self.items]     # fixed per task: once, not per step
         n_state = 10 * len(self.items) + len(self.scene.art_qpos)
         spaces = {"state": gym.spaces.Box(-np.inf, np.inf, (n_state,), np.float32),
                   "objects": gym.spaces.Box(-np.inf, np.inf, (MAX_ITEMS, OBJECT_COLS), np.float32),
@@ -223,7 +224,7 @@ class LiberoLongEnv(gym.Env):
         rows = np.zeros((MAX_ITEMS, OBJECT_COLS), np.float32)
         for i, it in enumerate(self.items):
             b = self.scene.body_ids[it.name]
-            rows[i, 0] = KINDS.index(it.kind)
+            rows[i, 0] = self._kind_index[i]
             rows[i, 1:4], rows[i, 4:8] = d.xpos[b], d.xquat[b]
             rows[i, 8:11] = d.xpos[b] - eef
             if it.name in self.scene.art_qpos:
