@@ -9,6 +9,8 @@
 #   libero_long: the object-state teacher the shipped student comes from (teacher_state), the demonstrations it was
 #                trained on (collected here first if missing: 500 clean + 500 DART, two processes, ~25 min), every
 #                8th observation, as the shipped LIBERO-Long-like student.
+# STAGE=train stops after the four students (e.g. to train beside another job and evaluate later, alone, with a
+# second call, which skips the finished students).
 # Usage: scripts/ablation.sh metaworld     (about 70 min on 2 CPU cores: four 16-min distillations + evaluation)
 #        scripts/ablation.sh libero_long   (about 2 h: collection, trajectories, four ~17-min distillations, 10 eps/task)
 set -euo pipefail
@@ -16,6 +18,8 @@ SUITE=${1:-metaworld}
 PY=${PY:-.venv/bin/python}
 STEPS=${STEPS:-2500}
 WORKERS=${WORKERS:-0}
+STAGE=${STAGE:-all}
+case "$STAGE" in all|train) ;; *) echo "scripts/ablation.sh: unknown STAGE '$STAGE'; valid: all, train" >&2; exit 2 ;; esac
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 OUT=runs/ablation/$SUITE
 case "$SUITE" in
@@ -42,6 +46,7 @@ train labels_mixed --labels mixed
 train labels_teacher --labels teacher
 train labels_gt --labels gt
 train w10 --w 10
+[ "$STAGE" = train ] && exit 0
 $PY -m bench.run --suite "$SUITE" --episodes "$EPISODES" --workers "$WORKERS" --out "results/$SUITE/ablation" --resume --methods \
   "ar@$TEACHER" "jacobi@$TEACHER" "jacobi@$OUT/labels_mixed" "jacobi@$OUT/labels_teacher" "jacobi@$OUT/labels_gt" \
   "jacobi@$OUT/w10"
