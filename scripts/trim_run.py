@@ -1,0 +1,25 @@
+# Usage: python scripts/trim_run.py RUN_DIR COPY_DIR  (COPY_DIR keeps the untrimmed files)
+"""Keep the first K episodes per (method, task) of an interrupted run (episode-major, so these are complete and
+paired), write its summary; the full journal stays in runs/ as a copy."""
+import json, shutil, sys
+from pathlib import Path
+import pandas as pd
+sys.path.insert(0, ".")
+from bench.summary import write_summary
+out, keep = Path(sys.argv[1]), Path(sys.argv[2])
+eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+keep.mkdir(parents=True, exist_ok=True)
+for f in ("episodes.parquet", "decodes.parquet", "meta.json"):
+    shutil.copy(out / f, keep / f)
+n = eps.groupby(["method", "task"]).episode.apply(lambda s: next(i for i in range(len(s) + 1) if i not in set(s)))
+k = int(n.min())
+print("complete episodes per (method, task):", k, "; episodes done:", len(eps))
+eps = eps[eps.episode < k]
+decs = decs[decs.episode < k] if "episode" in decs else decs
+eps.to_parquet(out / "episodes.parquet"); decs.to_parquet(out / "decodes.parquet")
+meta = json.loads((out / "meta.json").read_text())
+meta["config"]["episodes"] = k
+meta["seeds"] = {t: s[:k] for t, s in meta["seeds"].items()}
+meta["status"] = f"interrupted, trimmed to the first {k} episodes per method and task ({len(eps)} episodes)"
+(out / "meta.json").write_text(json.dumps(meta, indent=2, default=str))
+print(write_summary(out, meta, with_plots=True)[:3000])
