@@ -1,6 +1,8 @@
-# Usage: python scripts/trim_run.py RUN_DIR COPY_DIR  (COPY_DIR keeps the untrimmed files)
 """Keep the first K episodes per (method, task) of an interrupted run (episode-major, so these are complete and
-paired), write its summary; the full journal stays in runs/ as a copy."""
+paired) and write its summary; COPY_DIR keeps the untrimmed files.
+
+    python scripts/trim_run.py RUN_DIR COPY_DIR
+"""
 import json, shutil, sys
 from pathlib import Path
 import pandas as pd
