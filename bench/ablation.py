@@ -66,7 +66,10 @@ def main(argv=None) -> int:
     run = Path(a.run)
     summary = pd.read_csv(run / "summary.csv")
     t = ablation_rows(a.suite, summary, a.students)
-    md = to_markdown(t, summary[summary["model"] == "teacher"])
+    # reference rows: the methods on the students' own teacher (recorded in each student's checkpoint)
+    teachers = {Path(json.loads((checkpoint_path(a.suite, s) / "config.json").read_text())["record"]["teacher"]).name
+                for s in a.students}
+    md = to_markdown(t, summary[summary["model"].map(lambda m: Path(str(m)).name).isin(teachers)])
     out = Path(a.out or run / "ablation.md")
     out.write_text(md)
     t.to_csv(out.with_suffix(".csv"), index=False)
