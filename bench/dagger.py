@@ -109,7 +109,9 @@ def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: st
                    unit="ep", disable=not progress, mininterval=2.0, dynamic_ncols=True)
         for tname in task_names:
             task = suite.task(tname)
-            env, expert = task.make_env(use_image=False), task.make_expert()
+            # image suites' envs skip their camera (state policies); other suites' envs take no options
+            env = task.make_env(use_image=False) if suite.has_image else task.make_env()
+            expert = task.make_expert()
             try:
                 for ep in range(seed_offset, seed_offset + episodes):
                     if (tname, ep) in done:

@@ -51,7 +51,7 @@ class Suite:
     action_dim: int
     tasks: dict[str, Task]
     binary_action_dims: tuple[int, ...] = ()   # dims tokenized as open/close (e.g. a robosuite gripper)
-    has_image: bool = False
+    has_image: bool = False                     # envs render a camera; make_env(use_image=False) skips it
     n_init_states: int | None = None            # fixed initial states (LIBERO-style); None = any seed
 
     def task(self, name: str) -> Task:

@@ -86,3 +86,12 @@ def test_file_loads_as_demos_resumes_and_refuses_another_run(tmp_path):
     with pytest.raises(KeyError):
         dagger("libero_long", "teacher_state", 1, 0.5, str(tmp_path / "y.hdf5"), 2000, ["no_such_task"],
                progress=False)
+
+
+def test_runs_on_a_suite_without_images(tmp_path):
+    """Meta-World's envs take no camera option (bench.dagger once passed LIBERO's use_image to every suite)."""
+    out = tmp_path / "mw.hdf5"
+    s = dagger("metaworld", "teacher", 1, 0.0, str(out), 2000, ["reach"], progress=False)
+    d = load_demos(out)
+    assert s["tasks"]["reach"]["episodes"] == 1 and len(d) == 1 and d[0]["task"] == "reach"
+    assert len(d[0]["actions"]) == len(d[0]["obs"]["state"]) > 0

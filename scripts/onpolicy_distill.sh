@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Consistency distillation with on-policy observations (not in the seed): the seed's L_C + w L_AR, unchanged, on the
+# demonstrations' observations plus the observations a low-w student visits in closed loop (bench.dagger, beta = 0:
+# the student drives every chunk, the scripted expert's action is recorded). On those states the mixed labels are
+# the teacher's fixed point (its expert action where the teacher is farther than delta_max), so the student is taught
+# the teacher's behaviour where its own drift takes it -- the states where the low-w student loses success.
+# Then the student's Jacobi decoding and CEED beside teacher AR and Jacobi on the same evaluation episodes, and the
+# table (bench.ablation). Every step resumes if interrupted.
+# Usage: scripts/onpolicy_distill.sh metaworld   (about 35 min on 2 CPU cores)
+set -euo pipefail
+SUITE=${1:-metaworld}
+DRIVER=${DRIVER:-student_w003}       # the policy whose visited states are added (a shipped name or a folder)
+W=${W:-0.03}
+STEPS=${STEPS:-8000}
+DRIVE_EPISODES=${DRIVE_EPISODES:-20} # per task, demo-split initial states from --seed-offset on
+EPISODES=${EPISODES:-50}             # evaluation episodes per task
+PY=${PY:-.venv/bin/python}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+DEMOS=data/${SUITE}_demos.hdf5
+DRIVEN=data/${SUITE}_onpolicy_$(basename "$DRIVER").hdf5
+TRAJ=runs/distill/$SUITE/trajectories_onpolicy_$(basename "$DRIVER").h5
+NAME=onpolicy_w$W
+OUT=runs/onpolicy/$SUITE/$NAME
+[ -f "$DEMOS" ] || $PY -m suites.collect --suite "$SUITE" --demos 50 --out "$DEMOS"
+$PY -m bench.dagger --suite "$SUITE" --model "$DRIVER" --episodes "$DRIVE_EPISODES" --beta 0 --seed-offset 2000 \
+  --out "$DRIVEN"
+$PY -m models.distill --suite "$SUITE" --stage trajectories --every 1 --data "$DEMOS,$DRIVEN" --traj "$TRAJ" --threads 2
+if [ ! -f "$OUT/config.json" ]; then
+  resume=""; [ -f "runs/distill/$SUITE/${NAME}_state.pt" ] && resume=--resume
+  $PY -m models.distill --suite "$SUITE" --stage train --every 1 --data "$DEMOS,$DRIVEN" --steps "$STEPS" --w "$W" \
+    --threads 2 --traj "$TRAJ" --out "$OUT" $resume
+fi
+$PY -m bench.run --suite "$SUITE" --episodes "$EPISODES" --workers 2 --out "results/$SUITE/onpolicy" --resume \
+  --methods 'ar@teacher' 'jacobi@teacher' "jacobi@$OUT" "ceed(sigma=16)@$OUT"
+$PY -m bench.ablation --suite "$SUITE" --run "results/$SUITE/onpolicy" --out "results/$SUITE/onpolicy/onpolicy.md" \
+  --students "$OUT"
