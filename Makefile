@@ -25,7 +25,7 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 # The comparison table: every decoder on every task of $(SUITE), same episodes for every method. MODEL swaps the
-# teacher (e.g. MODEL=teacher_state); the student rows join beside the teacher the student was distilled from.
+# teacher (e.g. MODEL=teacher_objects); the student rows join beside the teacher the student was distilled from.
 bench: setup
 	$(BIN)/python -m bench.run --suite $(SUITE) --preset bench --episodes $(EPISODES) --workers $(WORKERS) \
 		$(if $(MODEL),--model $(MODEL)) --out results/$(SUITE)/bench$(if $(MODEL),_$(MODEL))
