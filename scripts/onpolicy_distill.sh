@@ -6,7 +6,9 @@
 # the teacher's behaviour where its own drift takes it -- the states where the low-w student loses success.
 # Then the student's Jacobi decoding and CEED beside teacher AR and Jacobi on the same evaluation episodes, and the
 # table (bench.ablation). Every step resumes if interrupted.
-# Usage: scripts/onpolicy_distill.sh metaworld   (about 35 min on 2 CPU cores)
+# Usage: scripts/onpolicy_distill.sh metaworld   (55 min on a 2-core AMD EPYC; training 39 of them). It distils from
+# the suite's `teacher` on data/<suite>_demos.hdf5, so as written it serves Meta-World (LIBERO-Long-like's state
+# teachers and v5 demonstration files are named otherwise).
 set -euo pipefail
 SUITE=${1:-metaworld}
 DRIVER=${DRIVER:-student_w003}       # the policy whose visited states are added (a shipped name or a folder)
