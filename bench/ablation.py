@@ -16,14 +16,23 @@ from .methods import checkpoint_path
 from .summary import JACOBI_DECODERS, success_ci
 
 
+def student_record(suite: str, student: str) -> dict:
+    return json.loads((checkpoint_path(suite, student) / "config.json").read_text())["record"]
+
+
+def model_names(summary: pd.DataFrame) -> pd.Series:
+    """Each row's model as a bare checkpoint name (rows name shipped models by name, others by folder)."""
+    return summary["model"].map(lambda m: Path(str(m)).name)
+
+
 def ablation_rows(suite: str, summary: pd.DataFrame, students: list[str]) -> pd.DataFrame:
     """One row per student: its checkpoint record's settings and its Jacobi row of the run's `summary`."""
     rows = []
-    model_names = summary["model"].map(lambda m: Path(str(m)).name)
+    names = model_names(summary)
     for s in students:
-        rec = json.loads((checkpoint_path(suite, s) / "config.json").read_text())["record"]
+        rec = student_record(suite, s)
         name = Path(s).name
-        hit = summary[(model_names == name) & summary["decoder"].isin(JACOBI_DECODERS)]
+        hit = summary[(names == name) & summary["decoder"].isin(JACOBI_DECODERS)]
         if hit.empty:
             raise KeyError(f"the run has no Jacobi row for student {s!r}; its methods: {summary['method'].tolist()}")
         r = hit.iloc[0]
@@ -67,9 +76,8 @@ def main(argv=None) -> int:
     summary = pd.read_csv(run / "summary.csv")
     t = ablation_rows(a.suite, summary, a.students)
     # reference rows: the methods on the students' own teacher (recorded in each student's checkpoint)
-    teachers = {Path(json.loads((checkpoint_path(a.suite, s) / "config.json").read_text())["record"]["teacher"]).name
-                for s in a.students}
-    md = to_markdown(t, summary[summary["model"].map(lambda m: Path(str(m)).name).isin(teachers)])
+    teachers = {Path(student_record(a.suite, s)["teacher"]).name for s in a.students}
+    md = to_markdown(t, summary[model_names(summary).isin(teachers)])
     out = Path(a.out or run / "ablation.md")
     out.write_text(md)
     t.to_csv(out.with_suffix(".csv"), index=False)
