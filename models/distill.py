@@ -205,11 +205,18 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     return record
 
 
+def teacher_folder(suite: str, teacher: str) -> Path:
+    """An existing folder as given, else the checkpoint of that name shipped for the suite."""
+    p = Path(teacher)
+    return p if p.is_dir() else Path("models/checkpoints") / suite / teacher
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--stage", choices=("all", "trajectories", "train"), default="all")
-    ap.add_argument("--teacher", help="default models/checkpoints/<suite>/teacher")
+    ap.add_argument("--teacher", help="a folder, or a name shipped for the suite (models/checkpoints/<suite>/NAME); "
+                                      "default teacher")
     ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
     ap.add_argument("--traj", help="trajectory file (default runs/distill/<suite>/trajectories.h5)")
     ap.add_argument("--out", help="default models/checkpoints/<suite>/student")
@@ -233,7 +240,7 @@ def main(argv=None):
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     from suites.collect import load_demos
-    teacher_path = Path(a.teacher or f"models/checkpoints/{a.suite}/teacher")
+    teacher_path = teacher_folder(a.suite, a.teacher or "teacher")
     teacher, atok, itok, tcfg = load_checkpoint(teacher_path, suite=a.suite)
     demos = load_demos(a.data or f"data/{a.suite}_demos.hdf5")   # one file or comma-separated files
     obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])

@@ -6,33 +6,41 @@
 # the teacher's behaviour where its own drift takes it -- the states where the low-w student loses success.
 # Then the student's Jacobi decoding and CEED beside teacher AR and Jacobi on the same evaluation episodes, and the
 # table (bench.ablation). Every step resumes if interrupted.
-# Usage: scripts/onpolicy_distill.sh metaworld   (55 min on a 2-core AMD EPYC; training 39 of them). It distils from
-# the suite's `teacher` on data/<suite>_demos.hdf5, so as written it serves Meta-World (LIBERO-Long-like's state
-# teachers and v5 demonstration files are named otherwise).
+# Usage: scripts/onpolicy_distill.sh metaworld   (55 min on a 2-core AMD EPYC; training 39 of them). Other suites or
+# teachers through the variables below, e.g. LIBERO-Long-like from teacher_objects:
+#   TEACHER=teacher_objects DEMOS=data/libero_long_demos_v5.hdf5,data/libero_long_dart_v5.hdf5 EVERY=8 \
+#   DRIVER=<a low-w student of teacher_objects> scripts/onpolicy_distill.sh libero_long
 set -euo pipefail
 SUITE=${1:-metaworld}
 DRIVER=${DRIVER:-student_w003}       # the policy whose visited states are added (a shipped name or a folder)
+TEACHER=${TEACHER:-teacher}          # shipped name or folder of the teacher to distil
 W=${W:-0.03}
 STEPS=${STEPS:-8000}
 DRIVE_EPISODES=${DRIVE_EPISODES:-20} # per task, demo-split initial states from --seed-offset on
+EVERY=${EVERY:-1}                    # every k-th demonstration step is a training observation (driven ones too)
 EPISODES=${EPISODES:-50}             # evaluation episodes per task
 PY=${PY:-.venv/bin/python}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-DEMOS=data/${SUITE}_demos.hdf5
+DEFAULT_DEMOS=data/${SUITE}_demos.hdf5
+DEMOS=${DEMOS:-$DEFAULT_DEMOS}       # comma-separated demonstration files
+TAG=""; [ "$TEACHER" = teacher ] || TAG=_$(basename "$TEACHER")   # the default teacher keeps the first run's names
 DRIVEN=data/${SUITE}_onpolicy_$(basename "$DRIVER").hdf5
-TRAJ=runs/distill/$SUITE/trajectories_onpolicy_$(basename "$DRIVER").h5
-NAME=onpolicy_w$W
+TRAJ=runs/distill/$SUITE/trajectories_onpolicy${TAG}_$(basename "$DRIVER").h5
+NAME=onpolicy${TAG}_w$W
 OUT=runs/onpolicy/$SUITE/$NAME
-[ -f "$DEMOS" ] || $PY -m suites.collect --suite "$SUITE" --demos 50 --out "$DEMOS"
+RESULTS=${RESULTS:-results/$SUITE/onpolicy}
+if [ "$DEMOS" = "$DEFAULT_DEMOS" ] && [ ! -f "$DEMOS" ]; then
+  $PY -m suites.collect --suite "$SUITE" --demos 50 --out "$DEMOS"
+fi
 $PY -m bench.dagger --suite "$SUITE" --model "$DRIVER" --episodes "$DRIVE_EPISODES" --beta 0 --seed-offset 2000 \
   --out "$DRIVEN"
-$PY -m models.distill --suite "$SUITE" --stage trajectories --every 1 --data "$DEMOS,$DRIVEN" --traj "$TRAJ" --threads 2
+$PY -m models.distill --suite "$SUITE" --stage trajectories --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --traj "$TRAJ" --threads 2
 if [ ! -f "$OUT/config.json" ]; then
   resume=""; [ -f "runs/distill/$SUITE/${NAME}_state.pt" ] && resume=--resume
-  $PY -m models.distill --suite "$SUITE" --stage train --every 1 --data "$DEMOS,$DRIVEN" --steps "$STEPS" --w "$W" \
+  $PY -m models.distill --suite "$SUITE" --stage train --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --steps "$STEPS" --w "$W" \
     --threads 2 --traj "$TRAJ" --out "$OUT" $resume
 fi
-$PY -m bench.run --suite "$SUITE" --episodes "$EPISODES" --workers 2 --out "results/$SUITE/onpolicy" --resume \
-  --methods 'ar@teacher' 'jacobi@teacher' "jacobi@$OUT" "ceed(sigma=16)@$OUT"
-$PY -m bench.ablation --suite "$SUITE" --run "results/$SUITE/onpolicy" --out "results/$SUITE/onpolicy/onpolicy.md" \
+$PY -m bench.run --suite "$SUITE" --episodes "$EPISODES" --workers 2 --out "$RESULTS" --resume \
+  --methods "ar@$TEACHER" "jacobi@$TEACHER" "jacobi@$OUT" "ceed(sigma=16)@$OUT"
+$PY -m bench.ablation --suite "$SUITE" --run "$RESULTS" --out "$RESULTS/onpolicy.md" \
   --students "$OUT"

@@ -6,7 +6,7 @@ import torch
 
 from models.checkpoint import save_checkpoint
 from models.distill import (TrajectoryFileError, collect_trajectories, consistency_loss, load_trajectories,
-                            mean_jacobi_passes, mixed_labels, train_student)
+                            mean_jacobi_passes, mixed_labels, teacher_folder, train_student)
 from models.synthetic import random_model, random_prefix
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 
@@ -122,3 +122,9 @@ def test_student_training_resumes_bit_for_bit(teacher, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(SystemExit, match="other settings"):
         train_student(path, tmp_path / "x", resume=True, **{**kw, "w": 10.0})
+
+
+def test_teacher_is_a_folder_or_a_shipped_name(tmp_path):
+    assert teacher_folder("metaworld", str(tmp_path)) == tmp_path
+    assert str(teacher_folder("libero_long", "teacher_objects")) == "models/checkpoints/libero_long/teacher_objects"
+    assert str(teacher_folder("metaworld", "teacher")) == "models/checkpoints/metaworld/teacher"
