@@ -10,36 +10,50 @@
 # teachers through the variables below, e.g. LIBERO-Long-like from teacher_objects:
 #   TEACHER=teacher_objects DEMOS=data/libero_long_demos_v5.hdf5,data/libero_long_dart_v5.hdf5 EVERY=8 \
 #   DRIVER=<a low-w student of teacher_objects> scripts/onpolicy_distill.sh libero_long
+# DRIVER may list several policies (comma-separated; a second DAgger round adds the states an on-policy student
+# visits): the k-th drives the demo-split episodes from 2000 + 1000 k on, so each adds initial states of its own.
+# THREADS=1 and UNTIL=train let two trainings share the machine; rerun without UNTIL to evaluate one alone.
 set -euo pipefail
 SUITE=${1:-metaworld}
-DRIVER=${DRIVER:-student_w003}       # the policy whose visited states are added (a shipped name or a folder)
+DRIVER=${DRIVER:-student_w003}       # the policies whose visited states are added (shipped names or folders)
 TEACHER=${TEACHER:-teacher}          # shipped name or folder of the teacher to distil
 W=${W:-0.03}
 STEPS=${STEPS:-8000}
 DRIVE_EPISODES=${DRIVE_EPISODES:-20} # per task, demo-split initial states from --seed-offset on
 EVERY=${EVERY:-1}                    # every k-th demonstration step is a training observation (driven ones too)
 EPISODES=${EPISODES:-50}             # evaluation episodes per task
+THREADS=${THREADS:-2}                # torch threads of the trajectory and training stages
+UNTIL=${UNTIL:-table}                # train: stop after the training (evaluate later, alone on the machine)
 PY=${PY:-.venv/bin/python}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 DEFAULT_DEMOS=data/${SUITE}_demos.hdf5
 DEMOS=${DEMOS:-$DEFAULT_DEMOS}       # comma-separated demonstration files
 TAG=""; [ "$TEACHER" = teacher ] || TAG=_$(basename "$TEACHER")   # the default teacher keeps the first run's names
-DRIVEN=data/${SUITE}_onpolicy_$(basename "$DRIVER").hdf5
-TRAJ=runs/distill/$SUITE/trajectories_onpolicy${TAG}_$(basename "$DRIVER").h5
-NAME=onpolicy${TAG}_w$W
+IFS=, read -r -a DRIVERS <<< "$DRIVER"
+DRIVEN=""; DTAG=""
+for k in "${!DRIVERS[@]}"; do
+  DRIVEN+=${DRIVEN:+,}data/${SUITE}_onpolicy_$(basename "${DRIVERS[$k]}").hdf5
+  [ "$k" = 0 ] || DTAG+=_plus_$(basename "${DRIVERS[$k]}")   # one driver keeps the first run's names
+done
+STAG=""; [ "$STEPS" = 8000 ] || STAG=_s$STEPS
+TRAJ=runs/distill/$SUITE/trajectories_onpolicy${TAG}_$(basename "${DRIVERS[0]}")$DTAG.h5
+NAME=onpolicy${TAG}${DTAG}_w$W$STAG
 OUT=runs/onpolicy/$SUITE/$NAME
 RESULTS=${RESULTS:-results/$SUITE/onpolicy}
 if [ "$DEMOS" = "$DEFAULT_DEMOS" ] && [ ! -f "$DEMOS" ]; then
   $PY -m suites.collect --suite "$SUITE" --demos 50 --out "$DEMOS"
 fi
-$PY -m bench.dagger --suite "$SUITE" --model "$DRIVER" --episodes "$DRIVE_EPISODES" --beta 0 --seed-offset 2000 \
-  --out "$DRIVEN"
-$PY -m models.distill --suite "$SUITE" --stage trajectories --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --traj "$TRAJ" --threads 2
+for k in "${!DRIVERS[@]}"; do
+  $PY -m bench.dagger --suite "$SUITE" --model "${DRIVERS[$k]}" --episodes "$DRIVE_EPISODES" --beta 0 \
+    --seed-offset $((2000 + 1000 * k)) --out "data/${SUITE}_onpolicy_$(basename "${DRIVERS[$k]}").hdf5"
+done
+$PY -m models.distill --suite "$SUITE" --stage trajectories --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --traj "$TRAJ" --threads "$THREADS"
 if [ ! -f "$OUT/config.json" ]; then
   resume=""; [ -f "runs/distill/$SUITE/${NAME}_state.pt" ] && resume=--resume
   $PY -m models.distill --suite "$SUITE" --stage train --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --steps "$STEPS" --w "$W" \
-    --threads 2 --traj "$TRAJ" --out "$OUT" $resume
+    --threads "$THREADS" --traj "$TRAJ" --out "$OUT" $resume
 fi
+[ "$UNTIL" = train ] && exit 0
 $PY -m bench.run --suite "$SUITE" --episodes "$EPISODES" --workers 2 --out "$RESULTS" --resume \
   --methods "ar@$TEACHER" "jacobi@$TEACHER" "jacobi@$OUT" "ceed(sigma=16)@$OUT"
 $PY -m bench.ablation --suite "$SUITE" --run "$RESULTS" --out "$RESULTS/onpolicy.md" \
