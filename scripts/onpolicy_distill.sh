@@ -29,12 +29,14 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 DEFAULT_DEMOS=data/${SUITE}_demos.hdf5
 DEMOS=${DEMOS:-$DEFAULT_DEMOS}       # comma-separated demonstration files
 TAG=""; [ "$TEACHER" = teacher ] || TAG=_$(basename "$TEACHER")   # the default teacher keeps the first run's names
+case "$UNTIL" in train|table) ;; *) echo "error: UNTIL=$UNTIL; valid: train, table" >&2; exit 2;; esac
 IFS=, read -r -a DRIVERS <<< "$DRIVER"
-DRIVEN=""; DTAG=""
+DRIVEN_FILES=(); DTAG=""
 for k in "${!DRIVERS[@]}"; do
-  DRIVEN+=${DRIVEN:+,}data/${SUITE}_onpolicy_$(basename "${DRIVERS[$k]}").hdf5
+  DRIVEN_FILES+=("data/${SUITE}_onpolicy_$(basename "${DRIVERS[$k]}").hdf5")
   [ "$k" = 0 ] || DTAG+=_plus_$(basename "${DRIVERS[$k]}")   # one driver keeps the first run's names
 done
+DRIVEN=$(IFS=,; echo "${DRIVEN_FILES[*]}")
 STAG=""; [ "$STEPS" = 8000 ] || STAG=_s$STEPS
 TRAJ=runs/distill/$SUITE/trajectories_onpolicy${TAG}_$(basename "${DRIVERS[0]}")$DTAG.h5
 NAME=onpolicy${TAG}${DTAG}_w$W$STAG
@@ -45,7 +47,7 @@ if [ "$DEMOS" = "$DEFAULT_DEMOS" ] && [ ! -f "$DEMOS" ]; then
 fi
 for k in "${!DRIVERS[@]}"; do
   $PY -m bench.dagger --suite "$SUITE" --model "${DRIVERS[$k]}" --episodes "$DRIVE_EPISODES" --beta 0 \
-    --seed-offset $((2000 + 1000 * k)) --out "data/${SUITE}_onpolicy_$(basename "${DRIVERS[$k]}").hdf5"
+    --seed-offset $((2000 + 1000 * k)) --out "${DRIVEN_FILES[$k]}"
 done
 $PY -m models.distill --suite "$SUITE" --stage trajectories --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --traj "$TRAJ" --threads "$THREADS"
 if [ ! -f "$OUT/config.json" ]; then
