@@ -41,7 +41,8 @@ STAG=""; [ "$STEPS" = 8000 ] || STAG=_s$STEPS
 TRAJ=runs/distill/$SUITE/trajectories_onpolicy${TAG}_$(basename "${DRIVERS[0]}")$DTAG.h5
 NAME=onpolicy${TAG}${DTAG}_w$W$STAG
 OUT=runs/onpolicy/$SUITE/$NAME
-RESULTS=${RESULTS:-results/$SUITE/onpolicy}
+DEFAULT_RESULTS=results/$SUITE/$NAME; [ "$NAME" = onpolicy_w0.03 ] && DEFAULT_RESULTS=results/$SUITE/onpolicy
+RESULTS=${RESULTS:-$DEFAULT_RESULTS}  # the first run keeps its folder; any other run gets its own
 if [ "$DEMOS" = "$DEFAULT_DEMOS" ] && [ ! -f "$DEMOS" ]; then
   $PY -m suites.collect --suite "$SUITE" --demos 50 --out "$DEMOS"
 fi
