@@ -140,14 +140,26 @@ def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, see
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
-                  resume: bool = False, target: str = "student") -> dict:
+                  resume: bool = False, target: str = "student", init_path: Path | None = None) -> dict:
     """Stage 2. With `state_path` and `save_every`, every `save_every` steps the training state is written, and
-    `resume` continues from it bit for bit (the settings must match)."""
+    `resume` continues from it bit for bit (the settings must match). `init_path` (not the seed's) starts the
+    student from an earlier student of the same teacher instead of the teacher itself: more consistency steps
+    without repeating the first ones; the trajectories, labels and the reference passes stay the teacher's."""
     if target not in TARGETS:
         raise ValueError(f"unknown consistency target {target!r}; valid: {', '.join(TARGETS)}")
-    student, atok, itok, tcfg = load_checkpoint(teacher_path)
-    teacher = load_checkpoint(teacher_path)[0].eval() if target == "teacher" else None
-    teacher_passes = mean_jacobi_passes(student, data, val_idx)
+    teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path)
+    teacher_passes = mean_jacobi_passes(teacher_model.eval(), data, val_idx)
+    teacher = teacher_model if target == "teacher" else None
+    student = load_checkpoint(teacher_path)[0]
+    if init_path is not None:
+        student, init_tok, _, icfg = load_checkpoint(init_path)
+        if student.cfg != teacher_model.cfg or init_tok.state_dict() != atok.state_dict():
+            raise ValueError(f"--init {init_path}: its model or action tokenizer differs from the teacher "
+                             f"{teacher_path}'s; valid: a student distilled from that teacher")
+        init_teacher = icfg.get("record", {}).get("teacher")
+        if init_teacher is not None and Path(init_teacher).resolve() != Path(teacher_path).resolve():
+            raise ValueError(f"--init {init_path} was distilled from {icfg['record']['teacher']}, not from "
+                             f"{teacher_path}; valid: a student of the teacher being distilled")
     delta_max = float(np.quantile(traj["teacher_l1"], delta_q))
     lab = torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"], delta_max, labels)).long()
     y_star, traj_t = torch.as_tensor(traj["fixed_point"]).long(), torch.as_tensor(traj["trajectory"]).long()
@@ -156,12 +168,15 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         blk.dropout = 0.0
     student.train()
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=max(0.05, 2 / steps))
+    warm = min(0.5, max(0.05, 2 / steps))       # a valid warm-up share for any step count, a single step included
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warm)
     g = torch.Generator().manual_seed(seed)
     hyper = {"steps": steps, "batch": batch, "lr": lr, "w": w, "labels": labels, "consistency": consistency,
              "delta_quantile": delta_q, "teacher": str(teacher_path), "n_traj": int(len(lab))}
     if target != "student":                       # only when set, so older training states still resume
         hyper["target"] = target
+    if init_path is not None:
+        hyper["init"] = str(init_path)
     t0, history, start = time.time(), [], 0
     if resume:
         start, history, elapsed = load_train_state(state_path, student, opt, sched, g, hyper, seed)
@@ -195,7 +210,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     student_passes = mean_jacobi_passes(student, data, val_idx)
     record = {"kind": "student", "objective": "L_C + w L_AR (consistency distillation, mixed labels)",
               "teacher": str(teacher_path), "labels": labels, "w": w, "consistency": consistency,
-              "consistency_target": target, "delta_max": delta_max, "delta_quantile": delta_q,
+              "consistency_target": target, "init": str(init_path) if init_path else None, "delta_max": delta_max, "delta_quantile": delta_q,
               "gt_label_share": float((traj["teacher_l1"] > delta_max).mean()) if labels == "mixed" else None,
               "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_rev(),
               "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
@@ -231,6 +246,8 @@ def main(argv=None):
                     help="L_C's target given Y*: the stop-gradient student (the seed's Eq. 5) or the frozen teacher")
     ap.add_argument("--delta-quantile", type=float, default=0.9,
                     help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
+    ap.add_argument("--init", help="stage 2: start the student from this student of the same teacher (a folder "
+                                   "or a shipped name) instead of the teacher")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--save-every", type=int, default=250, help="stage 2: write the training state every N steps")
@@ -260,7 +277,8 @@ def main(argv=None):
                             a.delta_quantile, a.seed, {"trajectories": str(traj_path), "n_samples": len(traj["sample"]),
                                                        "teacher_mean_passes_train": float(traj["passes"].mean())},
                             state_path=Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt"),
-                            save_every=a.save_every, resume=a.resume, target=a.target)
+                            save_every=a.save_every, resume=a.resume, target=a.target,
+                            init_path=teacher_folder(a.suite, a.init) if a.init else None)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
 
 

@@ -13,6 +13,8 @@
 # DRIVER may list several policies (comma-separated; a second DAgger round adds the states an on-policy student
 # visits): the k-th drives the demo-split episodes from 2000 + 1000 k on, so each adds initial states of its own.
 # THREADS=1 and UNTIL=train let two trainings share the machine; rerun without UNTIL to evaluate one alone.
+# INIT=<a student of the same teacher> starts the training from it instead of the teacher (models.distill --init):
+# STEPS more consistency steps on top of that student's, on the new observations.
 set -euo pipefail
 SUITE=${1:-metaworld}
 DRIVER=${DRIVER:-student_w003}       # the policies whose visited states are added (shipped names or folders)
@@ -24,6 +26,7 @@ EVERY=${EVERY:-1}                    # every k-th demonstration step is a traini
 EPISODES=${EPISODES:-50}             # evaluation episodes per task
 THREADS=${THREADS:-2}                # torch threads of the trajectory and training stages
 UNTIL=${UNTIL:-table}                # train: stop after the training (evaluate later, alone on the machine)
+INIT=${INIT:-}                       # empty: the student starts from the teacher (the seed's recipe)
 PY=${PY:-.venv/bin/python}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 DEFAULT_DEMOS=data/${SUITE}_demos.hdf5
@@ -39,7 +42,8 @@ done
 DRIVEN=$(IFS=,; echo "${DRIVEN_FILES[*]}")
 STAG=""; [ "$STEPS" = 8000 ] || STAG=_s$STEPS
 TRAJ=runs/distill/$SUITE/trajectories_onpolicy${TAG}_$(basename "${DRIVERS[0]}")$DTAG.h5
-NAME=onpolicy${TAG}${DTAG}_w$W$STAG
+ITAG=""; INIT_ARG=(); [ -z "$INIT" ] || { ITAG=_from_$(basename "$INIT"); INIT_ARG=(--init "$INIT"); }
+NAME=onpolicy${TAG}${DTAG}_w$W$STAG$ITAG
 OUT=runs/onpolicy/$SUITE/$NAME
 DEFAULT_RESULTS=results/$SUITE/$NAME; [ "$NAME" = onpolicy_w0.03 ] && DEFAULT_RESULTS=results/$SUITE/onpolicy
 RESULTS=${RESULTS:-$DEFAULT_RESULTS}  # the first run keeps its folder; any other run gets its own
@@ -54,7 +58,7 @@ $PY -m models.distill --suite "$SUITE" --stage trajectories --teacher "$TEACHER"
 if [ ! -f "$OUT/config.json" ]; then
   resume=""; [ -f "runs/distill/$SUITE/${NAME}_state.pt" ] && resume=--resume
   $PY -m models.distill --suite "$SUITE" --stage train --teacher "$TEACHER" --every "$EVERY" --data "$DEMOS,$DRIVEN" --steps "$STEPS" --w "$W" \
-    --threads "$THREADS" --traj "$TRAJ" --out "$OUT" $resume
+    --threads "$THREADS" --traj "$TRAJ" --out "$OUT" "${INIT_ARG[@]}" $resume
 fi
 [ "$UNTIL" = train ] && exit 0
 $PY -m bench.run --suite "$SUITE" --episodes "$EPISODES" --workers 2 --out "$RESULTS" --resume \

@@ -81,6 +81,20 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path, target):
     with pytest.raises(ValueError, match="valid: student, teacher"):
         train_student(path, tmp_path / "s2", data, traj, idx, steps=1, batch=8, lr=1e-3, w=1.0, labels="teacher",
                       consistency=True, delta_q=0.9, seed=0, record_extra={}, target="self")
+    if target != "student":
+        return
+    # --init: a second stage starts from the first student (its passes, not the teacher's), while the reference
+    # passes stay the teacher's; a model of another shape is refused
+    kw = dict(data=data, traj=traj, val_idx=idx, steps=1, batch=8, lr=1e-9, w=1.0, labels="teacher",
+              consistency=True, delta_q=0.9, seed=0, record_extra={})
+    rec2 = train_student(path, tmp_path / "again", init_path=tmp_path / "student", **kw)
+    assert rec2["init"] == str(tmp_path / "student")
+    assert rec2["val_jacobi_passes"]["teacher"] == pytest.approx(before)
+    assert rec2["val_jacobi_passes"]["student"] == pytest.approx(rec["val_jacobi_passes"]["student"], abs=0.05)
+    other = random_model("tiny", 0.3, seed=2, action_dim=4, chunk=2)
+    save_checkpoint(tmp_path / "other", other, tok, InstructionTokenizer(max_len=other.cfg.instr_len), {})
+    with pytest.raises(ValueError, match="differs from the teacher"):
+        train_student(path, tmp_path / "x", init_path=tmp_path / "other", **kw)
 
 
 def test_trajectory_file_errors_and_resume(teacher, tmp_path):
