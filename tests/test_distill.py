@@ -95,6 +95,10 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path, target):
     save_checkpoint(tmp_path / "other", other, tok, InstructionTokenizer(max_len=other.cfg.instr_len), {})
     with pytest.raises(ValueError, match="differs from the teacher"):
         train_student(path, tmp_path / "x", init_path=tmp_path / "other", **kw)
+    save_checkpoint(tmp_path / "foreign", m, tok, InstructionTokenizer(max_len=m.cfg.instr_len),
+                    {"kind": "student", "teacher": str(tmp_path / "another_teacher")})
+    with pytest.raises(ValueError, match="not from"):
+        train_student(path, tmp_path / "x", init_path=tmp_path / "foreign", **kw)
 
 
 def test_trajectory_file_errors_and_resume(teacher, tmp_path):
