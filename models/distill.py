@@ -150,7 +150,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path)
     teacher_passes = mean_jacobi_passes(teacher_model.eval(), data, val_idx)
     teacher = teacher_model if target == "teacher" else None
-    student = load_checkpoint(teacher_path)[0]
+    student, init_chain = load_checkpoint(teacher_path)[0], None
     if init_path is not None:
         student, init_tok, _, icfg = load_checkpoint(init_path)
         if student.cfg != teacher_model.cfg or init_tok.state_dict() != atok.state_dict():
@@ -160,6 +160,9 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         if init_teacher is not None and Path(init_teacher).resolve() != Path(teacher_path).resolve():
             raise ValueError(f"--init {init_path} was distilled from {icfg['record']['teacher']}, not from "
                              f"{teacher_path}; valid: a student of the teacher being distilled")
+        # the chain of students this one continues, so the record says how many steps and which w came before
+        init_chain = {k: icfg.get("record", {}).get(k) for k in ("w", "steps", "labels", "trajectories", "git_rev",
+                                                                 "init", "init_record")}
     delta_max = float(np.quantile(traj["teacher_l1"], delta_q))
     lab = torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"], delta_max, labels)).long()
     y_star, traj_t = torch.as_tensor(traj["fixed_point"]).long(), torch.as_tensor(traj["trajectory"]).long()
@@ -210,7 +213,8 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     student_passes = mean_jacobi_passes(student, data, val_idx)
     record = {"kind": "student", "objective": "L_C + w L_AR (consistency distillation, mixed labels)",
               "teacher": str(teacher_path), "labels": labels, "w": w, "consistency": consistency,
-              "consistency_target": target, "init": str(init_path) if init_path else None, "delta_max": delta_max, "delta_quantile": delta_q,
+              "consistency_target": target, "init": str(init_path) if init_path else None,
+              "init_record": init_chain, "delta_max": delta_max, "delta_quantile": delta_q,
               "gt_label_share": float((traj["teacher_l1"] > delta_max).mean()) if labels == "mixed" else None,
               "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_rev(),
               "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),

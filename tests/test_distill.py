@@ -88,7 +88,7 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path, target):
     kw = dict(data=data, traj=traj, val_idx=idx, steps=1, batch=8, lr=1e-9, w=1.0, labels="teacher",
               consistency=True, delta_q=0.9, seed=0, record_extra={})
     rec2 = train_student(path, tmp_path / "again", init_path=tmp_path / "student", **kw)
-    assert rec2["init"] == str(tmp_path / "student")
+    assert rec2["init"] == str(tmp_path / "student") and rec2["init_record"]["steps"] == 150
     assert rec2["val_jacobi_passes"]["teacher"] == pytest.approx(before)
     assert rec2["val_jacobi_passes"]["student"] == pytest.approx(rec["val_jacobi_passes"]["student"], abs=0.05)
     other = random_model("tiny", 0.3, seed=2, action_dim=4, chunk=2)
