@@ -36,8 +36,10 @@ def main(argv=None):
         raise SystemExit(f"error: {len(files)} data files but {len(names)} source names; give one name per file")
     traj = load_trajectories(Path(a.traj))
     _, _, itok, cfg = load_checkpoint(teacher_folder(a.suite, a.teacher), suite=a.suite)
-    counts = [len(load_demos(f)) for f in files]                      # demo ids run on across the files
-    data = build_samples(load_demos(a.data), cfg["model"]["chunk"], itok, tuple(cfg["record"]["hyper"]["obs_keys"]))
+    per_file = [load_demos(f) for f in files]                          # demo ids run on across the files
+    counts = [len(d) for d in per_file]
+    data = build_samples([d for ds in per_file for d in ds], cfg["model"]["chunk"], itok,
+                         tuple(cfg["record"]["hyper"]["obs_keys"]))
     demo, task = data["demo"][traj["sample"]], np.asarray(data["task"])[traj["sample"]]
     source = np.searchsorted(np.cumsum(counts), demo, side="right")
     l1 = traj["teacher_l1"]
