@@ -137,6 +137,13 @@ def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, see
     return float(torch.cat(passes).mean())
 
 
+def split_samples(data: dict, teacher_record: dict, every: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """-> (training, validation) sample indices: every `every`-th observation of the demonstrations the teacher
+    trained on, and every 4th of those it held out (its record's `val_demos`), the validation passes' set."""
+    is_val = np.isin(data["demo"], np.array(teacher_record.get("val_demos", []), dtype=int))
+    return np.nonzero(~is_val)[0][::every], np.nonzero(is_val)[0][::4]
+
+
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
@@ -150,9 +157,9 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path)
     teacher_passes = mean_jacobi_passes(teacher_model.eval(), data, val_idx)
     teacher = teacher_model if target == "teacher" else None
-    student, init_chain = load_checkpoint(teacher_path)[0], None
+    student, init_tok, _, icfg = load_checkpoint(init_path or teacher_path)    # a fresh copy of its weights
+    init_chain = None
     if init_path is not None:
-        student, init_tok, _, icfg = load_checkpoint(init_path)
         if student.cfg != teacher_model.cfg or init_tok.state_dict() != atok.state_dict():
             raise ValueError(f"--init {init_path}: its model or action tokenizer differs from the teacher "
                              f"{teacher_path}'s; valid: a student distilled from that teacher")
@@ -266,10 +273,7 @@ def main(argv=None):
     demos = load_demos(a.data or f"data/{a.suite}_demos.hdf5")   # one file or comma-separated files
     obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])
     data = build_samples(demos, teacher.cfg.chunk, itok, obs_keys)
-    val_demos = np.array(tcfg["record"].get("val_demos", []), dtype=int)
-    is_val = np.isin(data["demo"], val_demos)
-    train_idx = np.nonzero(~is_val)[0][:: a.every]
-    val_idx = np.nonzero(is_val)[0][::4]
+    train_idx, val_idx = split_samples(data, tcfg["record"], a.every)
     gt = action_tokens(atok, data["actions"])
     traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
     if a.stage in ("all", "trajectories"):

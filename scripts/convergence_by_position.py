@@ -2,7 +2,7 @@
 the pass after which each token position stops changing, averaged per action dimension and per chunk step, and the
 share of chunks by pass count. A diagnostic for students that stall above a pass count (which tokens hold them).
 
-    python scripts/convergence_by_position.py --suite libero_long --every 8 \
+    python scripts/convergence_by_position.py --suite libero_long \
         --data data/libero_long_demos_v5.hdf5,data/libero_long_dart_v5.hdf5 \
         --out results/libero_long/convergence_by_position.json teacher_objects student_objects_w003 PATH ...
 
@@ -21,7 +21,7 @@ import torch
 from decoders.jacobi import decode_jacobi
 from models.checkpoint import load_checkpoint
 from models.data import build_samples
-from models.distill import _prefix_batch, teacher_folder
+from models.distill import _prefix_batch, split_samples, teacher_folder
 from suites.collect import load_demos
 
 
@@ -44,7 +44,6 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--data", required=True, help="comma-separated demonstration files")
-    ap.add_argument("--every", type=int, default=1)
     ap.add_argument("--out", required=True)
     ap.add_argument("models", nargs="+", help="checkpoint folders or names shipped for the suite")
     a = ap.parse_args(argv)
@@ -56,7 +55,7 @@ def main(argv=None):
         rec = load_checkpoint(rec["teacher"])[3]["record"]
     obs_keys = tuple(rec["hyper"]["obs_keys"])
     data = build_samples(load_demos(a.data), first.cfg.chunk, itok, obs_keys)
-    idx = np.nonzero(np.isin(data["demo"], np.array(rec["val_demos"], dtype=int)))[0][::4]
+    idx = split_samples(data, rec)[1]
     out = {"suite": a.suite, "data": a.data, "n_observations": int(len(idx)), "models": {}}
     for path in paths:
         model = load_checkpoint(path, suite=a.suite)[0].eval()
