@@ -94,6 +94,18 @@ def load_trajectories(path: Path) -> dict[str, np.ndarray]:
                                   "the trajectories stage") from e
 
 
+def with_student_states(traj: dict[str, np.ndarray], states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Stage 2 with --student-states (not in the seed): the teacher's trajectories plus a student's Jacobi
+    trajectories of the same samples. The student's rows are the states its own decoding visits (after one pass it
+    is mostly right, a few translation tokens off), which the teacher's trajectories rarely contain; they join L_C
+    with the teacher's fixed point, labels and distances, so L_AR and delta_max see each sample the same way."""
+    if not np.array_equal(states["sample"], traj["sample"]):
+        raise TrajectoryFileError("the student-state trajectories cover other samples than the teacher's; collect "
+                                  "both with the same --data and --every")
+    extra = {k: (states[k] if k in ("passes", "trajectory") else traj[k]) for k in traj}
+    return {k: np.concatenate([traj[k], extra[k]]) for k in traj}
+
+
 def mixed_labels(fixed_point, gt, teacher_l1, delta_max: float, labels: str = "mixed"):
     """AR labels per sample: the teacher's fixed point, or the demonstration where teacher L1 > delta_max."""
     if labels not in LABELS:
@@ -178,7 +190,8 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         blk.dropout = 0.0
     student.train()
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
-    warm = min(0.5, max(0.05, 2 / steps))       # a valid warm-up share for any step count, a single step included
+    # a valid warm-up share for any step count: OneCycleLR divides by warm * steps - 1, zero at 0.5 of 2 steps
+    warm = min(0.45, max(0.05, 2 / steps))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warm)
     g = torch.Generator().manual_seed(seed)
     hyper = {"steps": steps, "batch": batch, "lr": lr, "w": w, "labels": labels, "consistency": consistency,
@@ -259,6 +272,8 @@ def main(argv=None):
                     help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
     ap.add_argument("--init", help="stage 2: start the student from this student of the same teacher (a folder "
                                    "or a shipped name) instead of the teacher")
+    ap.add_argument("--student-states", help="also collect this student's Jacobi trajectories on the same "
+                                             "observations; its intermediate states join L_C's (not the seed's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--save-every", type=int, default=250, help="stage 2: write the training state every N steps")
@@ -276,14 +291,30 @@ def main(argv=None):
     train_idx, val_idx = split_samples(data, tcfg["record"], a.every)
     gt = action_tokens(atok, data["actions"])
     traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
+    states_path = None
+    if a.student_states:
+        states_model_path = teacher_folder(a.suite, a.student_states)
+        states_path = traj_path.with_name(f"{traj_path.stem}_states_{states_model_path.name}.h5")
     if a.stage in ("all", "trajectories"):
         collect_trajectories(teacher, atok, data, gt, train_idx, traj_path, seed=a.seed)
+        if states_path is not None:
+            smodel, stok, _, _ = load_checkpoint(states_model_path)
+            if smodel.cfg != teacher.cfg or stok.state_dict() != atok.state_dict():
+                raise SystemExit(f"error: --student-states {states_model_path}: its model or action tokenizer "
+                                 f"differs from the teacher {teacher_path}'s; valid: a student of that teacher")
+            # other random guesses than the teacher's, so row 0 is not the teacher's row 0 again
+            collect_trajectories(smodel.eval(), atok, data, gt, train_idx, states_path, seed=a.seed + 7919)
     if a.stage in ("all", "train"):
         traj = load_trajectories(traj_path)
+        extra = {"trajectories": str(traj_path), "n_samples": len(traj["sample"]),
+                 "teacher_mean_passes_train": float(traj["passes"].mean())}
+        if states_path is not None:
+            states = load_trajectories(states_path)
+            traj = with_student_states(traj, states)
+            extra.update(student_states=str(states_path), student_states_mean_passes=float(states["passes"].mean()))
         rec = train_student(teacher_path, Path(a.out or f"models/checkpoints/{a.suite}/student"), data, traj,
                             val_idx, a.steps, a.batch, a.lr, a.w, a.labels, not a.no_consistency,
-                            a.delta_quantile, a.seed, {"trajectories": str(traj_path), "n_samples": len(traj["sample"]),
-                                                       "teacher_mean_passes_train": float(traj["passes"].mean())},
+                            a.delta_quantile, a.seed, extra,
                             state_path=Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt"),
                             save_every=a.save_every, resume=a.resume, target=a.target,
                             init_path=teacher_folder(a.suite, a.init) if a.init else None)

@@ -6,7 +6,8 @@ import torch
 
 from models.checkpoint import save_checkpoint
 from models.distill import (TrajectoryFileError, collect_trajectories, consistency_loss, load_trajectories,
-                            mean_jacobi_passes, mixed_labels, teacher_folder, train_student)
+                            mean_jacobi_passes, mixed_labels, teacher_folder, train_student,
+                            with_student_states)
 from models.synthetic import random_model, random_prefix
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 
@@ -124,6 +125,29 @@ def test_trajectory_file_errors_and_resume(teacher, tmp_path):
     tpath.write_bytes(b"not an hdf5 file")
     with pytest.raises(TrajectoryFileError, match="corrupt"):
         load_trajectories(tpath)
+
+
+def test_student_states_join_consistency_with_the_teachers_fixed_point(teacher, tmp_path):
+    path, m, tok = teacher
+    data = synthetic_data(m.cfg, 24)
+    gt = torch.as_tensor(tok.encode(data["actions"]).reshape(24, -1))
+    other = random_model("tiny", 0.3, seed=3, action_dim=4, chunk=3)      # stands in for a student
+    traj = load_trajectories(collect_trajectories(m, tok, data, gt, np.arange(24), tmp_path / "t.h5", batch=8))
+    states = load_trajectories(collect_trajectories(other, tok, data, gt, np.arange(24), tmp_path / "s.h5",
+                                                    batch=8, seed=5))
+    assert not np.array_equal(states["fixed_point"], traj["fixed_point"])
+    both = with_student_states(traj, states)
+    assert len(both["sample"]) == 48
+    assert np.array_equal(both["trajectory"][24:], states["trajectory"])    # the student's rows ...
+    assert np.array_equal(both["passes"][24:], states["passes"])
+    for k in ("sample", "fixed_point", "gt", "teacher_l1"):                  # ... with the teacher's targets
+        assert np.array_equal(both[k][24:], traj[k]) and np.array_equal(both[k][:24], traj[k])
+    rec = train_student(path, tmp_path / "st", data, both, np.arange(24), steps=2, batch=8, lr=1e-3, w=1.0,
+                        labels="mixed", consistency=True, delta_q=0.9, seed=0, record_extra={})
+    assert rec["val_jacobi_passes"]["student"] > 0
+    fewer = load_trajectories(collect_trajectories(other, tok, data, gt, np.arange(20), tmp_path / "f.h5", batch=8))
+    with pytest.raises(TrajectoryFileError, match="other samples"):
+        with_student_states(traj, fewer)
 
 
 def test_student_training_resumes_bit_for_bit(teacher, tmp_path):
