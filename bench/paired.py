@@ -6,7 +6,8 @@ and the discordant counts (the pairs that carry the difference).
     python -m bench.paired results/libero_long/RUN_A:ar@teacher_objects results/libero_long/RUN_B:jacobi@STUDENT
 
 Each argument is RUN:METHOD, RUN a run folder (its episodes.parquet) or the parquet file itself, METHOD a method
-name of that run (the `method` column of its tables).
+name of that run (the `method` column of its tables). Join several with `+` to pool runs of other episodes (e.g.
+episodes 0-49 from one run and 50-99 from another): RUN1:METHOD1+RUN2:METHOD2.
 """
 from __future__ import annotations
 
@@ -42,6 +43,11 @@ def load_method(spec: str) -> pd.DataFrame:
     return own
 
 
+def load_pooled(spec: str) -> pd.DataFrame:
+    """'RUN1:METHOD1+RUN2:METHOD2...' -> their episodes together (a repeated episode is refused later)."""
+    return pd.concat([load_method(part) for part in spec.split("+")], ignore_index=True)
+
+
 def paired_difference(a: pd.DataFrame, b: pd.DataFrame, n_boot: int = 10000, seed: int = 0) -> dict:
     """Success of b minus a over the episodes both have (joined on suite, task, episode, seed), in points."""
     for name, df in (("A", a), ("B", b)):
@@ -68,13 +74,13 @@ def paired_difference(a: pd.DataFrame, b: pd.DataFrame, n_boot: int = 10000, see
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("a", help="RUN:METHOD, the reference (e.g. teacher AR)")
+    ap.add_argument("a", help="RUN:METHOD (or several joined by +), the reference (e.g. teacher AR)")
     ap.add_argument("b", help="RUN:METHOD, the method compared with it")
     ap.add_argument("--boot", type=int, default=10000, help="bootstrap resamples")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     a = ap.parse_args(argv)
     try:
-        r = paired_difference(load_method(a.a), load_method(a.b), a.boot)
+        r = paired_difference(load_pooled(a.a), load_pooled(a.b), a.boot)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

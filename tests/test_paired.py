@@ -2,7 +2,7 @@
 import pandas as pd
 import pytest
 
-from bench.paired import load_method, main, paired_difference
+from bench.paired import load_method, load_pooled, main, paired_difference
 
 
 def episodes(method: str, success: list[bool], tasks=("a", "b"), first: int = 0) -> pd.DataFrame:
@@ -43,3 +43,9 @@ def test_errors_name_the_problem_and_what_is_valid(tmp_path, capsys):
     assert main([f"{tmp_path}:ar", f"{tmp_path}:jacobi@m"]) == 0
     assert "B - A = -50.0 points" in capsys.readouterr().out
     assert main([f"{tmp_path}:ar", f"{tmp_path}:nope"]) == 2
+    later = tmp_path / "later"
+    later.mkdir()
+    episodes("ar", [True, True], first=5).to_parquet(later / "episodes.parquet")
+    assert len(load_pooled(f"{tmp_path}:ar+{later}:ar")) == 4
+    assert main([f"{tmp_path}:ar+{tmp_path}:ar", f"{tmp_path}:jacobi@m"]) == 2     # the same episodes twice
+    assert "repeated episodes" in capsys.readouterr().err
