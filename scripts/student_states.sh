@@ -5,12 +5,14 @@
 # after one pass and held by a few translation tokens; the teacher's trajectories rarely hold such states, so L_C
 # trained on them alone leaves those passes in place. Then the new student's Jacobi decoding and CEED beside teacher
 # AR and Jacobi on the same evaluation episodes. Every step resumes if interrupted.
-# Usage, the two students committed (2-core AMD EPYC):
-#   LIBERO-Long-like (trajectories 3 min, training 3,000 steps ~18 min at 2 threads alone, evaluation ~35 min):
+# Usage, the two students committed (times measured on a 2-core AMD EPYC, where those runs ran):
+#   LIBERO-Long-like (trajectories 3.2 min, training 3,000 steps 29 min at one thread beside another training,
+#   evaluation 32 min alone):
 #     TEACHER=teacher_objects INIT=student_objects_w003 DATA=data/libero_long_demos_v5.hdf5,data/libero_long_dart_v5.hdf5 \
 #     EVERY=8 TRAJ=runs/distill/libero_long/trajectories_objects.h5 STEPS=3000 EPISODES=20 \
 #     OUT=models/checkpoints/libero_long/student_objects_states scripts/student_states.sh libero_long
-#   Meta-World (trajectories 3 min, training 2,000 steps ~10 min at 2 threads, evaluation ~10 min):
+#   Meta-World (student trajectories 2.8 min, training 2,000 steps 17 min at one thread beside an evaluation,
+#   evaluation 8 min alone):
 #     INIT=student_onpolicy DATA=data/metaworld_demos.hdf5,data/metaworld_onpolicy_student_w003.hdf5 \
 #     TRAJ=runs/distill/metaworld/trajectories_onpolicy_student_w003.h5 STEPS=2000 \
 #     OUT=models/checkpoints/metaworld/student_states scripts/student_states.sh metaworld
