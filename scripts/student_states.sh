@@ -16,7 +16,7 @@
 #     INIT=student_onpolicy DATA=data/metaworld_demos.hdf5,data/metaworld_onpolicy_student_w003.hdf5 \
 #     TRAJ=runs/distill/metaworld/trajectories_onpolicy_student_w003.h5 STEPS=2000 \
 #     OUT=models/checkpoints/metaworld/student_states scripts/student_states.sh metaworld
-# INIT must exist first: on LIBERO-Long-like the README's student_objects_w003 command (5,000 steps, ~33 min), on
+# INIT must exist first: on LIBERO-Long-like the README's student_objects_w003 command (5,000 steps; 55 min at one thread beside another training), on
 # Meta-World scripts/onpolicy_distill.sh metaworld (student_onpolicy). UNTIL=train stops after the training.
 set -euo pipefail
 SUITE=${1:?usage: scripts/student_states.sh SUITE (with TEACHER, INIT, DATA, TRAJ, ... as above)}
