@@ -75,7 +75,7 @@ def paired_difference(a: pd.DataFrame, b: pd.DataFrame, n_boot: int = 10000, see
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("a", help="RUN:METHOD (or several joined by +), the reference (e.g. teacher AR)")
-    ap.add_argument("b", help="RUN:METHOD, the method compared with it")
+    ap.add_argument("b", help="RUN:METHOD (or several joined by +), the method compared with it")
     ap.add_argument("--boot", type=int, default=10000, help="bootstrap resamples")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     a = ap.parse_args(argv)

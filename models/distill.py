@@ -156,6 +156,14 @@ def split_samples(data: dict, teacher_record: dict, every: int = 1) -> tuple[np.
     return np.nonzero(~is_val)[0][::every], np.nonzero(is_val)[0][::4]
 
 
+def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path: Path) -> None:
+    """A student continued (--init) or decoded for its states (--student-states) must be the teacher's shape and
+    tokenizer: its tokens and trajectories are read against the teacher's."""
+    if model.cfg != teacher.cfg or tok.state_dict() != teacher_tok.state_dict():
+        raise ValueError(f"{what}: its model or action tokenizer differs from the teacher {teacher_path}'s; valid: a "
+                         "student distilled from that teacher")
+
+
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
@@ -172,9 +180,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     student, init_tok, _, icfg = load_checkpoint(init_path or teacher_path)    # a fresh copy of its weights
     init_chain = None
     if init_path is not None:
-        if student.cfg != teacher_model.cfg or init_tok.state_dict() != atok.state_dict():
-            raise ValueError(f"--init {init_path}: its model or action tokenizer differs from the teacher "
-                             f"{teacher_path}'s; valid: a student distilled from that teacher")
+        require_same_shape(f"--init {init_path}", student, init_tok, teacher_model, atok, teacher_path)
         init_teacher = icfg.get("record", {}).get("teacher")
         if init_teacher is not None and Path(init_teacher).resolve() != Path(teacher_path).resolve():
             raise ValueError(f"--init {init_path} was distilled from {icfg['record']['teacher']}, not from "
@@ -299,9 +305,10 @@ def main(argv=None):
         collect_trajectories(teacher, atok, data, gt, train_idx, traj_path, seed=a.seed)
         if states_path is not None:
             smodel, stok, _, _ = load_checkpoint(states_model_path)
-            if smodel.cfg != teacher.cfg or stok.state_dict() != atok.state_dict():
-                raise SystemExit(f"error: --student-states {states_model_path}: its model or action tokenizer "
-                                 f"differs from the teacher {teacher_path}'s; valid: a student of that teacher")
+            try:
+                require_same_shape(f"--student-states {states_model_path}", smodel, stok, teacher, atok, teacher_path)
+            except ValueError as e:
+                raise SystemExit(f"error: {e}") from None
             # other random guesses than the teacher's, so row 0 is not the teacher's row 0 again
             collect_trajectories(smodel.eval(), atok, data, gt, train_idx, states_path, seed=a.seed + 7919)
     if a.stage in ("all", "train"):
