@@ -185,11 +185,17 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
         return f"{r['tok_s_mean']:.0f} | {r['speedup']:.2f}x | {r['iterations']:.2f} | {success_ci(r)}"
     lines = ["| exit point | teacher tok/s | speedup | iterations | success [95% CI] | student tok/s | speedup | "
              "iterations | success [95% CI] |", "|---|---|---|---|---|---|---|---|---|"]
-    teachers = [m for m in t["model"].unique() if m != "student"]    # teacher, or the one the student came from
-    if len(teachers) != 1:
+    # the teacher is the model of the run's AR row (else the one not called student); the student the other one,
+    # so a named student (e.g. --methods ... 'ceed(sigma=16)@student_states') gets the table too
+    models = list(t["model"].unique())
+    ar_models = list(t.loc[t["decoder"] == "ar", "model"].unique())
+    teachers = ar_models if len(ar_models) == 1 else [m for m in models if m != "student"]
+    students = [m for m in models if m not in teachers]
+    if len(teachers) != 1 or len(students) != 1:
         return None
+    lines.insert(0, f"teacher = {teachers[0]}, student = {students[0]}\n")
     for sigma in (None, 16, 12, 8, 4):
-        a, b = cell(teachers[0], sigma), cell("student", sigma)
+        a, b = cell(teachers[0], sigma), cell(students[0], sigma)
         if a is None or b is None:
             return None
         lines.append(f"| {'none' if sigma is None else sigma} | {a} | {b} |")

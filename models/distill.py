@@ -156,12 +156,12 @@ def split_samples(data: dict, teacher_record: dict, every: int = 1) -> tuple[np.
     return np.nonzero(~is_val)[0][::every], np.nonzero(is_val)[0][::4]
 
 
-def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path: Path) -> None:
+def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path: Path,
+                       valid: str = "a student distilled from that teacher") -> None:
     """A student continued (--init) or decoded for its states (--student-states) must be the teacher's shape and
-    tokenizer: its tokens and trajectories are read against the teacher's."""
+    tokenizer: its tokens and trajectories are read against the teacher's (and two interpolated students alike)."""
     if model.cfg != teacher.cfg or tok.state_dict() != teacher_tok.state_dict():
-        raise ValueError(f"{what}: its model or action tokenizer differs from the teacher {teacher_path}'s; valid: a "
-                         "student distilled from that teacher")
+        raise ValueError(f"{what}: its model or action tokenizer differs from {teacher_path}'s; valid: {valid}")
 
 
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,

@@ -94,7 +94,7 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path, target):
     assert rec2["val_jacobi_passes"]["student"] == pytest.approx(rec["val_jacobi_passes"]["student"], abs=0.05)
     other = random_model("tiny", 0.3, seed=2, action_dim=4, chunk=2)
     save_checkpoint(tmp_path / "other", other, tok, InstructionTokenizer(max_len=other.cfg.instr_len), {})
-    with pytest.raises(ValueError, match="differs from the teacher"):
+    with pytest.raises(ValueError, match="differs from .*teacher.s; valid: a student distilled"):
         train_student(path, tmp_path / "x", init_path=tmp_path / "other", **kw)
     save_checkpoint(tmp_path / "foreign", m, tok, InstructionTokenizer(max_len=m.cfg.instr_len),
                     {"kind": "student", "teacher": str(tmp_path / "another_teacher")})
@@ -170,3 +170,30 @@ def test_teacher_is_a_folder_or_a_shipped_name(tmp_path):
     assert teacher_folder("metaworld", str(tmp_path)) == tmp_path
     assert str(teacher_folder("libero_long", "teacher_objects")) == "models/checkpoints/libero_long/teacher_objects"
     assert str(teacher_folder("metaworld", "teacher")) == "models/checkpoints/metaworld/teacher"
+
+
+def test_interpolated_student_lies_between_its_endpoints(teacher, tmp_path):
+    from models.checkpoint import load_checkpoint
+    from models.interpolate import interpolate
+    path, m, tok = teacher
+    itok = InstructionTokenizer(max_len=m.cfg.instr_len)
+    rec = {"kind": "student", "teacher": str(path)}
+    a, b = (random_model("tiny", 0.3, seed=s, action_dim=4, chunk=3) for s in (4, 5))
+    for name, model in (("a", a), ("b", b)):
+        save_checkpoint(tmp_path / name, model, tok, itok, rec)
+    for alpha in (0.0, 0.25, 1.0):
+        interpolate(tmp_path / "a", tmp_path / "b", alpha, tmp_path / f"mix{alpha}")
+        mix = load_checkpoint(tmp_path / f"mix{alpha}")[0].state_dict()
+        for k, v in a.state_dict().items():
+            want = (1 - alpha) * v.float() + alpha * b.state_dict()[k].float()
+            assert torch.allclose(mix[k].float(), want, atol=1e-6), k
+    assert load_checkpoint(tmp_path / "mix0.25")[3]["record"]["alpha"] == 0.25
+    with pytest.raises(ValueError, match=r"valid values lie in \[0, 1\]"):
+        interpolate(tmp_path / "a", tmp_path / "b", 1.5, tmp_path / "x")
+    with pytest.raises(ValueError, match="students of one teacher"):     # the teacher itself has no teacher
+        interpolate(tmp_path / "a", path, 0.5, tmp_path / "x")
+    other = random_model("tiny", 0.3, seed=2, action_dim=4, chunk=2)
+    save_checkpoint(tmp_path / "other", other, tok, InstructionTokenizer(max_len=other.cfg.instr_len), rec)
+    with pytest.raises(ValueError, match="differs from .*a.s; valid: a student of --a.s teacher"):
+        interpolate(tmp_path / "a", tmp_path / "other", 0.5, tmp_path / "x")
+    assert not (tmp_path / "x").exists()

@@ -214,7 +214,13 @@ def test_exit_point_grid_needs_every_cell():
             for m, dj, de in (("teacher", "jacobi", "early_exit"), ("student", "consistency", "ceed"))
             for d, s in [(dj, float("nan"))] + [(de, s) for s in (16, 12, 8, 4)]]
     md = exit_point_markdown(pd.DataFrame(rows))
-    assert md is not None and md.count("\n") == 6 and "| none |" in md and "| 4 |" in md
+    assert md is not None and md.count("\n") == 8 and "| none |" in md and "| 4 |" in md
+    assert md.startswith("teacher = teacher, student = student\n")
     assert exit_point_markdown(pd.DataFrame(rows[:-1])) is None        # student sigma=4 missing
     renamed = pd.DataFrame(rows).replace({"model": {"teacher": "teacher_state"}})   # the student's own teacher
-    assert exit_point_markdown(renamed) == md
+    assert exit_point_markdown(renamed) == md.replace("teacher = teacher,", "teacher = teacher_state,")
+    # a named student beside an AR row: the AR row's model is the teacher, the other model the student
+    named = pd.DataFrame(rows + [{**rows[0], "decoder": "ar", "sigma": float("nan")}]).replace(
+        {"model": {"student": "student_states"}})
+    assert exit_point_markdown(named) == md.replace("student = student", "student = student_states")
+    assert exit_point_markdown(pd.concat([named, named.assign(model="third")])) is None   # which student?
