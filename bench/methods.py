@@ -46,6 +46,34 @@ def checkpoint_path(suite: str, model: str) -> Path:
     return Path(model)
 
 
+def shipped_checkpoints() -> list[tuple[str, str, str]]:
+    """-> (suite, name, one line from its training record) for every checkpoint under models/checkpoints, so that
+    `--list` shows which named students exist and how each was made."""
+    rows = []
+    for ck in sorted(CHECKPOINTS.glob("*/*/config.json")):
+        rec = json.loads(ck.read_text()).get("record", {})
+        kind = rec.get("kind", "?")
+        words = [kind]
+        if kind == "teacher":
+            hyper = rec.get("hyper", {})
+            words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
+                         f"{rec.get('n_demos')} demonstrations")
+        elif kind == "student":
+            words.append(f"of {Path(rec.get('teacher', '?')).name}")
+            if "alpha" in rec:          # models.interpolate
+                words.append(f"interpolated {1 - rec['alpha']:g} {Path(rec['a']).name} + {rec['alpha']:g} "
+                             f"{Path(rec['b']).name}")
+            else:
+                words.append(f"labels {rec.get('labels')}, w {rec.get('w')}, {rec.get('steps')} steps"
+                             + (f" from {Path(rec['init']).name}" if rec.get("init") else "")
+                             + (", with its own Jacobi states" if rec.get("student_states") else ""))
+            passes = rec.get("val_jacobi_passes")
+            if passes:
+                words.append(f"validation Jacobi passes {passes['teacher']:.2f} (teacher) -> {passes['student']:.2f}")
+        rows.append((ck.parent.parent.name, ck.parent.name, ", ".join(words)))
+    return rows
+
+
 def has_student(suite: str) -> bool:
     return (checkpoint_path(suite, "student") / "config.json").is_file()
 

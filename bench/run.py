@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from .env_info import environment
 from .journal import Journal
-from .methods import ALIASES, checkpoint_path, make_method, parse_method, preset
+from .methods import ALIASES, checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
 
 WARMUP_CALLS = 3
 _W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
@@ -98,6 +98,8 @@ def list_everything() -> str:
         lines.append(f"  {name}: {dec} {opts or ''} on the {model} (consistency-distilled) checkpoint")
     lines.append("  expert, random: the scripted expert / uniform random actions (same policy interface)")
     lines.append("presets: bench (the comparison table), table7 (exit points x teacher/student)")
+    lines.append("checkpoints shipped (--model NAME or 'METHOD@NAME'; `student` is the one consistency and ceed use):")
+    lines += [f"  {suite}/{name}: {text}" for suite, name, text in shipped_checkpoints()]
     return "\n".join(lines)
 
 

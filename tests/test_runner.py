@@ -178,6 +178,12 @@ def test_list_names_suites_tasks_and_decoders(capsys):
     text = capsys.readouterr().out
     for s in ("metaworld", "pick-place", "jacobi", "early_exit", "sigma", "fastv", "ratio", "consistency"):
         assert s in text
+    # the shipped checkpoints, each with how it was made (a named student's recipe, an interpolation's ends)
+    assert "  metaworld/teacher: teacher, behaviour cloning on state+proprio, 5000 steps, 500 demonstrations" in text
+    assert "  metaworld/student_states: student, of teacher, labels mixed, w 0.03, 2000 steps from student_onpolicy, " \
+           "with its own Jacobi states, validation Jacobi passes 5.59 (teacher) -> 2.55" in text
+    assert "  metaworld/student_interp: student, of teacher, interpolated 0.7 student_onpolicy + 0.3 student_states" \
+        in text
 
 
 def test_every_table_label_parses_back_to_its_method():
