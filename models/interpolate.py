@@ -1,7 +1,7 @@
 """Weight interpolation between two students of one teacher (not the seed's; WiSE-FT / model-soup style).
 
-    python -m models.interpolate --suite metaworld --a student_onpolicy --b student_states --alpha 0.5 \
-        --out models/checkpoints/metaworld/student_mix05
+    python -m models.interpolate --suite metaworld --a student_onpolicy --b student_states --alpha 0.3 \
+        --out models/checkpoints/metaworld/student_interp      # the committed Meta-World student_interp
 
 writes a checkpoint whose every tensor is (1 - alpha) * A + alpha * B. Why: a consistency continuation (B, started
 from A with `--init`) moves along one line from "more AR-faithful, more iterations" (A) to "fewer iterations, a little
