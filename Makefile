@@ -9,7 +9,7 @@ MODEL   ?=
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test bench bench-decoders bench-regress baseline clean
+.PHONY: setup test bench reference bench-decoders bench-regress baseline clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,14 +24,23 @@ setup: $(BIN)/.installed
 test: setup
 	$(BIN)/python -m pytest -q
 
-# The comparison table: every decoder on every task of $(SUITE), same episodes for every method. MODEL swaps the
-# teacher (e.g. MODEL=teacher_objects); the student rows join beside the teacher the student was distilled from.
+# The comparison table: every decoder on every task of $(SUITE), same episodes for every method, into a new folder
+# runs/$(SUITE)/<date>_bench (ignored by git, so a clone stays clean; OUT=DIR [RESUME=1] to choose or complete one).
+# MODEL swaps the teacher; the student rows join beside the teacher the student was distilled from.
+# `make reference` rewrites the committed references instead (results/$(SUITE)/bench and results/micro).
 bench: setup
 	$(BIN)/python -m bench.run --suite $(SUITE) --preset bench --episodes $(EPISODES) --workers $(WORKERS) \
-		$(if $(MODEL),--model $(MODEL)) --out results/$(SUITE)/bench$(if $(MODEL),_$(MODEL))
+		$(if $(MODEL),--model $(MODEL)) $(if $(OUT),--out $(OUT)) $(if $(RESUME),--resume)
+
+reference: setup
+	rm -rf results/$(SUITE)/bench
+	$(BIN)/python -m bench.run --suite $(SUITE) --preset bench --episodes $(EPISODES) --workers $(WORKERS) \
+		--out results/$(SUITE)/bench
+	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out results/micro
+	git --no-pager diff --stat -- results/$(SUITE)/bench results/micro || true
 
 bench-decoders: setup
-	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out results/micro
+	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out runs/micro
 
 # Speed-ratio gate: wall-clock speedups vs AR, side by side in one process, against results/regress/baseline.json
 bench-regress: setup

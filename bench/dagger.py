@@ -82,7 +82,7 @@ def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: st
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     suite = get_suite(suite_name)
-    task_names = list(tasks) if tasks else list(suite.tasks)
+    task_names = [suite.task(t).name for t in tasks] if tasks else list(suite.tasks)   # aliases too
     for t in task_names:
         suite.task(t)                       # KeyError listing valid names before any work
     ck = checkpoint_path(suite_name, model)

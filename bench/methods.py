@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from decoders import REGISTRY, get_decoder
+from models.checkpoint import shipped_path, suite_names
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
 ALIASES = {"consistency": ("jacobi", {}, "student"), "ceed": ("early_exit", {"sigma": 16}, "student")}
@@ -40,10 +41,16 @@ class Method:
 
 
 def checkpoint_path(suite: str, model: str) -> Path:
-    """teacher, student, another checkpoint shipped for the suite (e.g. teacher_state), or a folder."""
-    if model in ("teacher", "student") or ("/" not in model and (CHECKPOINTS / suite / model).is_dir()):
-        return CHECKPOINTS / suite / model
-    return Path(model)
+    """teacher, student, another checkpoint shipped for the suite (e.g. student_seed; a former name too), or a folder."""
+    shipped = shipped_path(suite, model)
+    if shipped is not None:
+        return shipped
+    return CHECKPOINTS / suite / model if model in ("teacher", "student") else Path(model)
+
+
+def default_sigma(suite: str) -> int:
+    """`ceed`'s exit point: the suite's measured choice (models/checkpoints/<suite>/names.json), else the seed's 16."""
+    return int(suite_names(suite).get("ceed_sigma", 16))
 
 
 def shipped_checkpoints() -> list[tuple[str, str, str]]:
@@ -59,7 +66,9 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
             words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
                          f"{rec.get('n_demos')} demonstrations")
         elif kind == "student":
-            words.append(f"of {Path(rec.get('teacher', '?')).name}")
+            was = Path(rec.get("teacher", "?")).name
+            now = shipped_path(ck.parent.parent.name, was)
+            words.append(f"of {now.name} (then named {was})" if now is not None and now.name != was else f"of {was}")
             if "alpha" in rec:          # models.interpolate
                 words.append(f"interpolated {1 - rec['alpha']:g} {Path(rec['a']).name} + {rec['alpha']:g} "
                              f"{Path(rec['b']).name}")
@@ -83,7 +92,8 @@ def student_teacher(suite: str) -> str:
     when that is a checkpoint shipped for the suite (teacher, teacher_state), else its path."""
     rec = json.loads((checkpoint_path(suite, "student") / "config.json").read_text())["record"]
     p = Path(rec.get("teacher", "teacher"))
-    return p.name if p.parent.name == suite and (CHECKPOINTS / suite / p.name).is_dir() else str(p)
+    shipped = shipped_path(suite, p.name) if p.parent.name == suite else None   # a former name resolves too
+    return shipped.name if shipped is not None else str(p)
 
 
 def make_method(suite: str, decoder: str, options: dict | None = None, model: str | None = None) -> Method:
@@ -93,6 +103,8 @@ def make_method(suite: str, decoder: str, options: dict | None = None, model: st
         return Method(decoder, (), "-", None, policy=decoder)
     if decoder in ALIASES:
         alias, (decoder, preset, default_model) = decoder, ALIASES[decoder]
+        if "sigma" in preset:
+            preset = {**preset, "sigma": default_sigma(suite)}
         options = {**preset, **options}
         if model is None:
             if not has_student(suite):

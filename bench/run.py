@@ -18,9 +18,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from models.checkpoint import suite_names
+
 from .env_info import environment
 from .journal import Journal
-from .methods import ALIASES, checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
+from .methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
 
 WARMUP_CALLS = 3
 _W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
@@ -94,12 +96,22 @@ def list_everything() -> str:
     for name, d in sorted(REGISTRY.items()):
         opts = "; ".join(f"{k} ({o.valid}, default {o.default})" for k, o in d.options.items()) or "no options"
         lines.append(f"  {name}: {d.help}. Options: {opts}")
-    for name, (dec, opts, model) in ALIASES.items():
-        lines.append(f"  {name}: {dec} {opts or ''} on the {model} (consistency-distilled) checkpoint")
+    lines.append("  consistency: jacobi on the suite's `student` (CEED without exit); ceed: early_exit on the `student`, "
+                 "at the suite's default exit point (below; the seed's is 16)")
     lines.append("  expert, random: the scripted expert / uniform random actions (same policy interface)")
     lines.append("presets: bench (the comparison table), table7 (exit points x teacher/student)")
-    lines.append("checkpoints shipped (--model NAME or 'METHOD@NAME'; `student` is the one consistency and ceed use):")
-    lines += [f"  {suite}/{name}: {text}" for suite, name, text in shipped_checkpoints()]
+    lines.append("checkpoints shipped (--model NAME or 'METHOD@NAME'):")
+    shipped = shipped_checkpoints()
+    for suite in SUITES:
+        names = suite_names(suite)
+        lines += [f"  {s}/{name}: {text}" for s, name, text in shipped if s == suite]
+        for role, why in names.get("defaults", {}).items():
+            lines.append(f"  {suite} default {role}: {why}")
+        if "ceed_sigma" in names:
+            lines.append(f"  {suite} ceed exit point: sigma={names['ceed_sigma']}: {names.get('ceed_sigma_why', '')}")
+        if names.get("aliases"):
+            lines.append(f"  {suite} other names (former or shared): "
+                         + ", ".join(f"{a} = {b}" for a, b in names["aliases"].items()))
     return "\n".join(lines)
 
 
@@ -159,9 +171,7 @@ def main(argv=None) -> int:
     from suites import get_suite
     try:
         suite = get_suite(a.suite)
-        tasks = a.tasks.split(",") if a.tasks else list(suite.tasks)
-        for t in tasks:
-            suite.task(t)
+        tasks = [suite.task(t).name for t in a.tasks.split(",")] if a.tasks else list(suite.tasks)   # aliases too
         if a.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {a.episodes}")
         for t in tasks:                                        # validates the episode range (fixed init states)

@@ -10,23 +10,17 @@ import pandas as pd
 
 from .env_info import footer
 
-DEFINITIONS = """Metric definitions:
-- policy latency: wall time of one whole act() call (observation encoding, prefill, decoding, detokenizing), after
-  explicit warm-up calls (3 per worker and method); no call is dropped.
-- tok/s = action tokens per chunk / policy latency: mean, median, min and max over all calls.
-- speedup = mean tok/s of the method / mean tok/s of ar on the teacher (or, without it, the run's first ar row), same
-  machine, same run.
-- Hz = actions executed per call / policy latency (mean over calls; the whole chunk unless --execute K); loop Hz =
-  environment steps / episode wall time.
-- iterations = forward passes after prefill per chunk (ar: n-1, the first token comes from the prefill logits;
-  Jacobi: including the confirming pass).
-- fixed = tokens per chunk that reach their final value while an earlier position is still wrong, and keep it
-  (CLLM's stationary tokens; a chunk right after one pass has none).
-- fixed|in = tokens per chunk that reach their final value at a pass whose input had an earlier position wrong, and
-  keep it (predicted right "even if preceding tokens are incorrect", the seed's Section 5; includes fast-forwarded
-  tokens and counts a chunk right after one pass as n-2, the first token coming from the prefill).
-- success = episodes whose success check held, with a 95% Wilson interval; subgoals = sub-goals reached per episode.
-- agreement = share of tokens equal to greedy AR's on the same prefix (only with --check-ar)."""
+METRICS_DOC = Path(__file__).resolve().parent.parent / "docs" / "metrics.md"
+
+
+def _definitions(path: Path = METRICS_DOC) -> str:
+    """The metric definitions from docs/metrics.md (their one source), as written under every table."""
+    text = path.read_text()
+    body = text.split("<!-- definitions: start -->\n", 1)[1].split("\n<!-- definitions: end -->", 1)[0]
+    return "Metric definitions:\n" + body.strip("\n")
+
+
+DEFINITIONS = _definitions()
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:

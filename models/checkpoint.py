@@ -68,3 +68,22 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
     except RuntimeError as e:
         raise CheckpointError(f"{w_file}: weights do not match config.json: {str(e).splitlines()[0]} ...") from e
     return model.to(dtype).eval(), atok, itok, cfg
+
+
+SHIPPED = Path(__file__).resolve().parent / "checkpoints"
+
+
+def suite_names(suite: str) -> dict:
+    """models/checkpoints/<suite>/names.json: which shipped checkpoints are the defaults and why, the default CEED exit
+    point, and other names of shipped checkpoints ("aliases": former names, so that commands in older result folders
+    still run, and names shared across suites such as student_seed). {} when absent."""
+    f = SHIPPED / suite / "names.json"
+    return json.loads(f.read_text()) if f.is_file() else {}
+
+
+def shipped_path(suite: str, name: str) -> Path | None:
+    """The folder of the checkpoint shipped for `suite` under `name` (or a former name), else None."""
+    if "/" in name or not name:
+        return None
+    p = SHIPPED / suite / suite_names(suite).get("aliases", {}).get(name, name)
+    return p if p.is_dir() else None

@@ -253,7 +253,11 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
 def teacher_folder(suite: str, teacher: str) -> Path:
     """An existing folder as given, else the checkpoint of that name shipped for the suite."""
     p = Path(teacher)
-    return p if p.is_dir() else Path("models/checkpoints") / suite / teacher
+    if p.is_dir():
+        return p
+    from .checkpoint import shipped_path
+    shipped = shipped_path(suite, teacher)                  # former names too (models/checkpoints/<suite>/names.json)
+    return Path("models/checkpoints") / suite / (shipped.name if shipped else teacher)
 
 
 def main(argv=None):

@@ -6,8 +6,9 @@
 # student (README) is trained longer, so the ablation trains its own mixed, w = 1 row. Every step resumes if
 # interrupted.
 #   metaworld:   the shipped teacher, data/metaworld_demos.hdf5, every 2nd training observation.
-#   libero_long: the object-state teacher the shipped student comes from (teacher_state), the demonstrations it was
-#                trained on (collected here first if missing: 500 clean + 500 DART, two processes, ~25 min), every
+#   libero_long: the shipped teacher (TEACHER=... for another: the committed results/libero_long/ablation was made
+#                from teacher_state, no longer shipped; docs/research-log.md has its command), the demonstrations it
+#                was trained on (collected here first if missing: 500 clean + 500 DART, two processes, ~25 min), every
 #                8th observation, as the shipped LIBERO-Long-like student.
 # STAGE=train stops after the four students (e.g. to train beside another job and evaluate later, alone, with a
 # second call, which skips the finished students).
@@ -26,7 +27,7 @@ case "$SUITE" in
   metaworld)
     EPISODES=${EPISODES:-20}; TEACHER=teacher; DISTILL=() ;;
   libero_long)
-    EPISODES=${EPISODES:-10}; TEACHER=teacher_state
+    EPISODES=${EPISODES:-10}; TEACHER=${TEACHER:-teacher}
     DEMOS=data/libero_long_demos_v5.hdf5; DART=data/libero_long_dart_v5.hdf5
     # suites.collect resumes an existing file, so a complete one costs nothing
     $PY -m suites.collect --suite libero_long --demos 50 --no-images --out "$DEMOS" --no-progress & p1=$!

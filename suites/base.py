@@ -53,14 +53,18 @@ class Suite:
     binary_action_dims: tuple[int, ...] = ()   # dims tokenized as open/close (e.g. a robosuite gripper)
     has_image: bool = False                     # envs render a camera; make_env(use_image=False) skips it
     n_init_states: int | None = None            # fixed initial states (LIBERO-style); None = any seed
+    aliases: dict[str, str] = field(default_factory=dict)   # other names users type (Meta-World's env ids) -> task
 
     def task(self, name: str) -> Task:
+        """The task by its name or an alias (rows and seeds always use the task's own name, `Task.name`)."""
+        name = self.aliases.get(name, name)
         if name not in self.tasks:
-            raise KeyError(f"unknown task {name!r} in suite {self.name!r}; valid: {', '.join(self.tasks)}")
+            also = f" (or their aliases, e.g. {next(iter(self.aliases))})" if self.aliases else ""
+            raise KeyError(f"unknown task {name!r} in suite {self.name!r}; valid: {', '.join(self.tasks)}{also}")
         return self.tasks[name]
 
     def seed(self, task: str, split: str, episode: int) -> int:
-        self.task(task)
+        task = self.task(task).name
         if self.n_init_states is not None and split == "eval" and not 0 <= episode < self.n_init_states:
             raise ValueError(f"initial-state index {episode} out of range for suite {self.name!r}: "
                              f"valid 0..{self.n_init_states - 1}")

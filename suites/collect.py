@@ -246,7 +246,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                              f"got {noise}")
     if not images and not suite.has_image:
         raise ValueError(f"suite {suite_name!r} has no camera images; drop --no-images")
-    task_names = list(tasks) if tasks else list(suite.tasks)
+    task_names = [suite.task(t).name for t in tasks] if tasks else list(suite.tasks)   # aliases too
     for t in task_names:
         suite.task(t)                       # KeyError listing valid names before any work
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")

@@ -143,4 +143,5 @@ def make_suite() -> Suite:
                    meta={"env_id": _env_id(name), "benchmark": "MT10"})
         for name, instr in INSTRUCTIONS.items()
     }
-    return Suite(name="metaworld", action_dim=4, tasks=tasks, binary_action_dims=(), has_image=False)
+    return Suite(name="metaworld", action_dim=4, tasks=tasks, binary_action_dims=(), has_image=False,
+                 aliases={_env_id(t): t for t in tasks})       # Meta-World's own names (push-v3) too

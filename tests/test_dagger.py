@@ -64,12 +64,12 @@ def test_beta_one_is_the_expert_and_beta_zero_the_policy(env):
 
 def test_file_loads_as_demos_resumes_and_refuses_another_run(tmp_path):
     out = tmp_path / "dg.hdf5"
-    s = dagger("libero_long", "teacher_state", 1, 0.5, str(out), 2000, [TASK], progress=False)
+    s = dagger("libero_long", "teacher", 1, 0.5, str(out), 2000, [TASK], progress=False)
     assert s["tasks"][TASK]["episodes"] == 1
     demos = load_demos(out)
     assert len(demos) == 1 and demos[0]["task"] == TASK and demos[0]["seed"] == SUITE.seed(TASK, "demo", 2000)
     assert len(demos[0]["actions"]) == len(demos[0]["obs"]["state"])
-    again = dagger("libero_long", "teacher_state", 1, 0.5, str(out), 2000, [TASK], progress=False)
+    again = dagger("libero_long", "teacher", 1, 0.5, str(out), 2000, [TASK], progress=False)
     assert again["tasks"][TASK]["episodes"] == 1                 # nothing collected twice
     # the expert is Markov, so relabelling a file it labelled changes nothing, and the source stays as it was
     r = relabel("libero_long", str(out), str(tmp_path / "re.hdf5"), progress=False)
@@ -80,11 +80,11 @@ def test_file_loads_as_demos_resumes_and_refuses_another_run(tmp_path):
     with pytest.raises(FileNotFoundError):
         relabel("libero_long", str(tmp_path / "none.hdf5"), str(tmp_path / "z.hdf5"), progress=False)
     with pytest.raises(ValueError, match="another DAgger run"):
-        dagger("libero_long", "teacher_state", 1, 0.25, str(out), 2000, [TASK], progress=False)
+        dagger("libero_long", "teacher", 1, 0.25, str(out), 2000, [TASK], progress=False)
     with pytest.raises(ValueError, match="beta"):
-        dagger("libero_long", "teacher_state", 1, 1.5, str(tmp_path / "x.hdf5"), 2000, [TASK], progress=False)
+        dagger("libero_long", "teacher", 1, 1.5, str(tmp_path / "x.hdf5"), 2000, [TASK], progress=False)
     with pytest.raises(KeyError):
-        dagger("libero_long", "teacher_state", 1, 0.5, str(tmp_path / "y.hdf5"), 2000, ["no_such_task"],
+        dagger("libero_long", "teacher", 1, 0.5, str(tmp_path / "y.hdf5"), 2000, ["no_such_task"],
                progress=False)
 
 

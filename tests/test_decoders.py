@@ -129,3 +129,20 @@ def test_unknown_decoder_lists_valid():
         get_decoder("medusa")
     for name in REGISTRY:
         assert name in str(e.value)
+
+
+def test_jacobi_commit_equals_jacobi_and_ar_float64(models64):
+    """Prefix commit (decoders/jacobi_commit.py, docs/adding-a-decoder.md's example) re-feeds only the tokens after
+    the converged prefix: the same tokens as AR, and the same passes and trajectory as plain Jacobi."""
+    committed = 0
+    for (s, std), m in models64.items():
+        for batch, seed in ((1, 0), (1, 1), (8, 2), (8, 3)):
+            pre = random_prefix(m.cfg, batch, seed)
+            ar, _, _ = get_decoder("ar").run(m, pre)
+            ja, _, _ = get_decoder("jacobi").run(m, pre, seed=seed)
+            jc, _, _ = get_decoder("jacobi_commit").run(m, pre, seed=seed)
+            assert torch.equal(jc.tokens, ar.tokens) and jc.converged.all()
+            assert torch.equal(jc.forward_passes, ja.forward_passes)
+            assert torch.equal(jc.trajectory, ja.trajectory[:, :jc.trajectory.shape[1]])
+            committed += int((ja.forward_passes > 1).sum())
+    assert committed > 0          # some chunks needed more than one pass, so a prefix was committed and reused

@@ -369,3 +369,17 @@ def test_collect_without_images_records_low_dim_only(tmp_path):
     assert (cfg["object_slots"], cfg["object_cols"], cfg["state_dim"]) == (MAX_ITEMS, OBJECT_COLS - 1, 0)
     with pytest.raises(ValueError, match="without camera images"):
         collect("libero_long", [name], 2, out, progress=False)
+
+
+def test_robosuite_import_chatter_is_dropped_but_real_warnings_pass():
+    """A fresh interpreter importing the suite's scene prints none of robosuite's five setup warnings; a robosuite
+    warning of any other text still reaches stderr."""
+    import subprocess
+    import sys
+    code = ("import suites.libero_long.scene\n"
+            "from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as L\n"
+            "L.warning('a real warning')\n")
+    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stderr
+    for chatter in ("macro file", "robosuite_models", "mink"):
+        assert chatter not in err, err
+    assert "a real warning" in err

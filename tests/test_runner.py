@@ -61,7 +61,8 @@ def test_cli_two_tasks_two_episodes_with_trace_and_check_ar(tiny_ckpt, tmp_path)
     assert ((steps <= 4 * calls) & (steps > 4 * (calls - 1))).all()   # one call per 4-action chunk
     meta = json.loads((out / "meta.json").read_text())
     assert meta["status"] == "complete" and meta["environment"]["git_revision"]
-    assert "Metric definitions" in (out / "summary.md").read_text()
+    from bench.summary import DEFINITIONS                     # docs/metrics.md's list, verbatim under the table
+    assert DEFINITIONS in (out / "summary.md").read_text()
     assert len(pd.read_csv(out / "summary.csv")) == 1
     rrd = sorted((out / "traces").rglob("*.rrd"))
     assert len(rrd) == 4
@@ -69,6 +70,13 @@ def test_cli_two_tasks_two_episodes_with_trace_and_check_ar(tiny_ckpt, tmp_path)
     for p in ("/instruction", "/action", "/world/eef", "/world/eef_path", "/decode/iterations",
               "/decode/latency_ms", "/decode/fixed_tokens", "/decode/fixed_by_input", "/decode/jacobi_trajectory"):
         assert p in paths, (p, paths)
+
+
+def test_metaworld_env_ids_are_task_aliases(tiny_ckpt, tmp_path):
+    out = tmp_path / "run"
+    assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "push-v3", "--episodes", "1",
+                "--out", str(out)]) == 0
+    assert pd.read_parquet(out / "episodes.parquet").task.tolist() == ["push"]   # rows use the task's own name
 
 
 def test_same_episodes_for_every_method(tiny_ckpt, tmp_path):
@@ -180,10 +188,21 @@ def test_list_names_suites_tasks_and_decoders(capsys):
         assert s in text
     # the shipped checkpoints, each with how it was made (a named student's recipe, an interpolation's ends)
     assert "  metaworld/teacher: teacher, behaviour cloning on state+proprio, 5000 steps, 500 demonstrations" in text
-    assert "  metaworld/student_states: student, of teacher, labels mixed, w 0.03, 2000 steps from student_onpolicy, " \
-           "with its own Jacobi states, validation Jacobi passes 5.59 (teacher) -> 2.55" in text
     assert "  metaworld/student_interp: student, of teacher, interpolated 0.7 student_onpolicy + 0.3 student_states" \
         in text
+    # a renamed teacher is named as it is now, with the name the student's record gave it
+    assert "  libero_long/student: student, of teacher (then named teacher_objects), labels mixed, w 0.03, 3000 steps" \
+        in text
+    for suite in ("metaworld", "libero_long"):          # the defaults, and why, per suite
+        assert f"  {suite} default teacher: " in text and f"  {suite} default student: " in text
+        assert f"  {suite} ceed exit point: sigma=" in text
+
+
+def test_former_checkpoint_names_resolve():
+    from bench.methods import checkpoint_path
+    assert checkpoint_path("libero_long", "teacher_objects") == checkpoint_path("libero_long", "teacher")
+    assert checkpoint_path("libero_long", "student_objects_states").name == "student"
+    assert checkpoint_path("libero_long", "student_seed").name == "student_seed"
 
 
 def test_every_table_label_parses_back_to_its_method():

@@ -11,6 +11,9 @@ from __future__ import annotations
 from functools import partial
 
 from ..base import Suite, Task
+from ..quiet import quiet_robosuite
+
+quiet_robosuite()        # before anything in this package imports robosuite
 
 SUITE_NAME = "libero_long"
 N_INIT_STATES = 50
