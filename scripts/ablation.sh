@@ -34,7 +34,7 @@ case "$SUITE" in
     $PY -m suites.collect --suite libero_long --demos 50 --no-images --seed-offset 1000 \
       --noise 0.3,0.3,0.3,0,0,0.1,0 --out "$DART" --no-progress & p2=$!
     wait $p1; wait $p2
-    DISTILL=(--teacher "models/checkpoints/libero_long/$TEACHER" --data "$DEMOS,$DART" --every 8) ;;
+    DISTILL=(--teacher "$TEACHER" --data "$DEMOS,$DART" --every 8) ;;
   *) echo "scripts/ablation.sh: unknown suite '$SUITE'; valid: metaworld, libero_long" >&2; exit 2 ;;
 esac
 train() {  # name, distill args...
