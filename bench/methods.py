@@ -97,8 +97,8 @@ def make_method(suite: str, decoder: str, options: dict | None = None, model: st
         if model is None:
             if not has_student(suite):
                 raise FileNotFoundError(f"{alias!r} needs the consistency-distilled student of suite {suite!r} "
-                                        f"({checkpoint_path(suite, 'student')}); train it with "
-                                        f"`python -m models.distill --suite {suite}`")
+                                        f"({checkpoint_path(suite, 'student')}); valid: a student there, trained "
+                                        f"with `python -m models.distill --suite {suite}`, or {alias}@FOLDER")
             model = default_model
     elif decoder not in REGISTRY:
         raise KeyError(f"unknown decoder {decoder!r}; valid: {', '.join(sorted([*REGISTRY, *ALIASES]))}")
@@ -125,11 +125,11 @@ def parse_method(suite: str, spec: str) -> Method:
     `ceed(sigma=4)`, `jacobi(init=zeros)@runs/ablation/student_gt` (a checkpoint path): copy a row, rerun it."""
     m = _SPEC.match(spec.strip())
     if not m:
-        raise ValueError(f"bad method {spec!r}; write decoder(option=value,...)@model, e.g. early_exit(sigma=8)@student")
+        raise ValueError(f"bad method {spec!r}; valid: decoder(option=value,...)@model, e.g. early_exit(sigma=8)@student")
     opts = {}
     for kv in filter(None, (m["opts"] or "").split(",")):
         if "=" not in kv:
-            raise ValueError(f"bad option {kv!r} in method {spec!r}; write option=value")
+            raise ValueError(f"bad option {kv!r} in method {spec!r}; valid: option=value")
         k, v = kv.split("=", 1)
         opts[k.strip()] = _value(v.strip())
     return make_method(suite, m["dec"], opts, m["model"])
@@ -151,7 +151,8 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
         return ms
     if name == "table7":
         if not has_student(suite):
-            raise FileNotFoundError(f"preset table7 needs the student of suite {suite!r}")
+            raise FileNotFoundError(f"preset table7 needs the student of suite {suite!r}; valid: a suite that ships "
+                                    "one, or --methods")
         teacher = teacher or student_teacher(suite)
         ms = []
         for model in (teacher, "student"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics as st
+import sys
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import numpy as np
 import torch
 
 from decoders import get_decoder
+from suites.cli import Parser, command, int_at_least, number_in, refusing
 
 from .env_info import environment, footer
 
@@ -140,31 +142,36 @@ def format_report(rows, blocks, steps, n, info) -> str:
     return "\n".join(lines)
 
 
+@command
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", help="a checkpoint folder; default: random weights of --size")
     ap.add_argument("--size", default="3m")
-    ap.add_argument("--weight-std", type=float, default=0.02)
-    ap.add_argument("--chunk", type=int, default=4)
-    ap.add_argument("--action-dim", type=int, default=7)
-    ap.add_argument("--batch", type=int, default=1)
-    ap.add_argument("--prefixes", type=int, default=20)
-    ap.add_argument("--warmup", type=int, default=5)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--weight-std", type=number_in(0, lo_open=True), default=0.02)
+    ap.add_argument("--chunk", type=int_at_least(1), default=4)
+    ap.add_argument("--action-dim", type=int_at_least(1), default=7)
+    ap.add_argument("--batch", type=int_at_least(1), default=1)
+    ap.add_argument("--prefixes", type=int_at_least(1), default=20)
+    ap.add_argument("--warmup", type=int_at_least(0), default=5)
+    ap.add_argument("--repeats", type=int_at_least(1), default=3)
+    ap.add_argument("--threads", type=int_at_least(1), default=1)
     ap.add_argument("--methods", default="ar,jacobi,jacobi:init=zeros,early_exit:sigma=16,early_exit:sigma=8,"
                                          "early_exit:sigma=4,fastv:k=2,ratio=0.5")
     ap.add_argument("--out", help="write the report (Markdown) and the figures (JSON) here")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    from .validate import check_micro
     if a.checkpoint:
         from models.checkpoint import load_checkpoint
         from models.synthetic import random_prefix
-        model = load_checkpoint(a.checkpoint)[0]
+        with refusing("--checkpoint: "):
+            model = load_checkpoint(a.checkpoint)[0]
     else:
         from models.synthetic import random_model, random_prefix
-        model = random_model(a.size, a.weight_std, chunk=a.chunk, action_dim=a.action_dim)
+        with refusing("--size: "):
+            model = random_model(a.size, a.weight_std, chunk=a.chunk, action_dim=a.action_dim)
     methods = [parse_method(s) for s in _split_methods(a.methods)]
+    check_micro(model, methods, a.out)             # before any timing: a bad method fails now, not after the others
     prefixes = [random_prefix(model.cfg, a.batch, seed=i) for i in range(a.prefixes)]
     n = model.tokens_per_chunk
     info = environment()
@@ -184,6 +191,7 @@ def main(argv=None):
         (out / "micro.json").write_text(json.dumps({"config": vars(a), "n": n, "params": model.n_params(),
                                                     "methods": rows, "block_costs_s": blocks,
                                                     "ar_step_costs_s": steps, "environment": info}, indent=2))
+    return 0
 
 
 def _split_methods(s: str) -> list[str]:
@@ -198,4 +206,4 @@ def _split_methods(s: str) -> list[str]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

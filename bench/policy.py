@@ -29,7 +29,7 @@ class Policy(Protocol):
 def check_execute(k: int, chunk: int, who: str) -> None:
     """An execution horizon K must lie in 1..chunk (the actions one decode yields)."""
     if not 1 <= k <= chunk:
-        raise ValueError(f"--execute {k}: method {who} decodes {chunk}-step chunks; valid 1..{chunk}")
+        raise ValueError(f"--execute {k}: method {who} decodes {chunk}-step chunks; valid: 1..{chunk}")
 
 
 class TokenPolicy:

@@ -18,9 +18,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from suites.cli import Parser, command, int_at_least, refusing
+
 from .env_info import environment
 from .journal import Journal
 from .methods import ALIASES, checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
+from .validate import check_args, check_models, check_run_folder
 
 WARMUP_CALLS = 3
 _W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
@@ -34,14 +37,15 @@ def _init_worker(cfg: dict) -> None:
     _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, warm=set())
 
 
-def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None):
+def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None, folder: str | None = None):
     from .policy import ExpertPolicy, RandomPolicy, TokenPolicy
     if method.policy == "expert":
         return ExpertPolicy()
     if method.policy == "random":
         return RandomPolicy(suite.action_dim, chunk=4, seed=seed)
     from models.checkpoint import load_checkpoint
-    model, atok, itok, _ = load_checkpoint(checkpoint_path(suite.name, method.model), suite=suite.name,
+    # the folder the driver validated (bench.validate), else the method's own name for it
+    model, atok, itok, _ = load_checkpoint(folder or checkpoint_path(suite.name, method.model), suite=suite.name,
                                            action_dim=suite.action_dim)
     return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
                        name=method.label, execute=execute)
@@ -56,7 +60,8 @@ def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
     if task_name not in _W["envs"]:
         _W["envs"][task_name] = task.make_env()
     if mi not in _W["policies"]:
-        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"], cfg.get("execute"))
+        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"], cfg.get("execute"),
+                                          cfg.get("checkpoints", {}).get(method.label))
     policy, env = _W["policies"][mi], _W["envs"][task_name]
     seed = suite.seed(task_name, "eval", episode)
     trace = None
@@ -104,9 +109,9 @@ def list_everything() -> str:
 
 
 def parse_args(argv):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="metaworld")
-    ap.add_argument("--decoder", default="ar", help="a decoder, consistency, ceed, expert or random (see --list)")
+    ap.add_argument("--decoder", help="a decoder, consistency, ceed, expert or random (see --list; default ar)")
     ap.add_argument("--preset", help="a list of methods instead of one decoder: bench | table7")
     ap.add_argument("--methods", nargs="+", metavar="METHOD",
                     help="explicit methods, as the tables label them: 'ar@teacher' 'early_exit(sigma=8)@student' "
@@ -117,14 +122,15 @@ def parse_args(argv):
     ap.add_argument("--fastv-ratio", type=float, help="FastV share of perception tokens pruned")
     ap.add_argument("--model", help="teacher | student | a checkpoint folder (default: see --list)")
     ap.add_argument("--tasks", help="comma-separated task names (default: all tasks of the suite)")
-    ap.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
-    ap.add_argument("--first-episode", type=int, default=0)
+    ap.add_argument("--episodes", type=int_at_least(1), default=10, help="evaluation episodes per task")
+    ap.add_argument("--first-episode", type=int_at_least(0), default=0)
     ap.add_argument("--seed", type=int, default=0, help="policy seed (Jacobi's random initial guesses)")
     ap.add_argument("--out", help="run folder (default runs/<suite>/<date>_<decoder>)")
-    ap.add_argument("--workers", type=int, default=0, help="parallel episode processes (0 = all cores)")
-    ap.add_argument("--threads", type=int, default=1,
+    ap.add_argument("--workers", type=int_at_least(0, " (0: one per core)"), default=0,
+                    help="parallel episode processes (0 = all cores)")
+    ap.add_argument("--threads", type=int_at_least(1), default=1,
                     help="torch threads per worker (1: several threads per process oversubscribe a loaded machine)")
-    ap.add_argument("--execute", type=int, metavar="K",
+    ap.add_argument("--execute", type=int_at_least(1, ", at most the chunk of every method"), metavar="K",
                     help="execute only the first K actions of each decoded chunk, then decode again (receding "
                          "horizon; default: the whole chunk, as the seed)")
     ap.add_argument("--trace", action="store_true", help="write one Rerun .rrd per episode")
@@ -137,59 +143,39 @@ def parse_args(argv):
 
 def resolve_methods(a) -> list:
     if a.preset and a.methods:
-        raise ValueError("pass --preset or --methods, not both")
+        raise ValueError("--preset with --methods; valid: one of them, not both")
     if a.preset:
         return preset(a.preset, a.suite, a.model)
     if a.methods:
         ms = [parse_method(a.suite, spec) for spec in a.methods]
         if len({m.label for m in ms}) < len(ms):
-            raise ValueError(f"--methods names a method twice (labels {[m.label for m in ms]}); two checkpoint "
-                             "folders with the same name need different names")
+            raise ValueError(f"--methods names a method twice (labels {[m.label for m in ms]}); valid: each method "
+                             "once (two checkpoint folders with the same name need different names)")
         return ms
     opts = {k: v for k, v in (("sigma", a.sigma), ("init", a.init), ("k", a.fastv_k), ("ratio", a.fastv_ratio))
             if v is not None}
-    return [make_method(a.suite, a.decoder, opts, a.model)]
+    return [make_method(a.suite, a.decoder or "ar", opts, a.model)]
 
 
+@command
 def main(argv=None) -> int:
     a = parse_args(sys.argv[1:] if argv is None else argv)
     if a.list:
         print(list_everything())
         return 0
-    from suites import get_suite
-    try:
-        suite = get_suite(a.suite)
-        tasks = a.tasks.split(",") if a.tasks else list(suite.tasks)
-        for t in tasks:
-            suite.task(t)
-        if a.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {a.episodes}")
-        for t in tasks:                                        # validates the episode range (fixed init states)
-            suite.seed(t, "eval", a.first_episode)
-            suite.seed(t, "eval", a.first_episode + a.episodes - 1)
+    # everything checkable is checked before the run folder exists (bench.validate); a refusal is one line, exit 2
+    suite, tasks = check_args(a)
+    with refusing():
         methods = resolve_methods(a)
-        if a.execute is not None:
-            check_execute(a.suite, methods, a.execute)
-    except (KeyError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
-        return 2
-    out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or ('methods' if a.methods else a.decoder)}")
-    if (out / "episodes.jsonl").exists() and not a.resume:
-        print(f"error: {out} already holds a run; pass --resume to complete it or choose another --out",
-              file=sys.stderr)
-        return 2
+    out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or ('methods' if a.methods else a.decoder or 'ar')}")
+    check_run_folder(a, out, [m.label for m in methods])
+    checkpoints = check_models(suite, methods, a.execute)
     out.mkdir(parents=True, exist_ok=True)
     workers = a.workers or os.cpu_count() or 1
     config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
               "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
               "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
     meta_path = out / "meta.json"
-    if a.resume and meta_path.exists():
-        old = json.loads(meta_path.read_text())["config"]
-        if old["suite"] != a.suite or old["methods"] != config["methods"] or old.get("execute") != a.execute:
-            print(f"error: --resume with another suite, method list or --execute than the run in {out} "
-                  f"(was {old['suite']}: {old['methods']}, execute {old.get('execute')})", file=sys.stderr)
-            return 2
     journal = Journal(out)
     done = journal.done()
     # episode-major: an interrupted run holds about as many episodes of every task for every method (a valid, smaller
@@ -205,7 +191,7 @@ def main(argv=None) -> int:
           f"{len(done)} done, {len(jobs)} to run on {workers} worker(s)")
     for m in methods:
         print(f"  {m.label}: model {m.model} ({checkpoint_path(a.suite, m.model) if m.policy == 'token' else '-'})")
-    wcfg = {**config, "methods": methods, "out": str(out)}
+    wcfg = {**config, "methods": methods, "out": str(out), "checkpoints": checkpoints}
     status = "complete"
     t0 = time.perf_counter()
     try:
@@ -243,15 +229,6 @@ def _execute(jobs, wcfg, workers, journal) -> None:
             if n % 50 == 0:
                 journal.compact()
     bar.close()
-
-
-def check_execute(suite: str, methods, k: int) -> None:
-    """--execute K must fit every token method's chunk; checked before any episode runs (the policy's own check,
-    read from each checkpoint's config without loading its weights)."""
-    from .policy import check_execute as check
-    for m in methods:
-        if m.policy == "token":
-            check(k, json.loads((checkpoint_path(suite, m.model) / "config.json").read_text())["model"]["chunk"], m.label)
 
 
 def _model_record(suite: str, m) -> dict:

@@ -41,30 +41,37 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
     cfg_file, w_file = path / "config.json", path / "model.safetensors"
     for f in (cfg_file, w_file):
         if not f.is_file():
-            raise CheckpointError(f"checkpoint file missing: {f} (a checkpoint folder holds config.json and "
-                                  "model.safetensors; train one with `python -m models.train`)")
+            raise CheckpointError(f"checkpoint file missing: {f}; valid: a checkpoint folder holding config.json "
+                                  "and model.safetensors (`python -m models.train` writes one)")
     try:
         cfg = json.loads(cfg_file.read_text())
         if cfg.get("format") != FORMAT:
-            raise CheckpointError(f"{cfg_file}: format {cfg.get('format')!r}, expected {FORMAT!r}")
+            raise CheckpointError(f"{cfg_file}: format {cfg.get('format')!r}; valid: {FORMAT!r}")
         mcfg = ModelConfig(**cfg["model"])
         atok = ActionTokenizer.from_state_dict(cfg["action_tokenizer"])
         itok = InstructionTokenizer(**cfg["instruction_tokenizer"])
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise CheckpointError(f"{cfg_file}: corrupt or incomplete config ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"{cfg_file}: corrupt or incomplete config ({type(e).__name__}: {e}); valid: the "
+                              "config.json save_checkpoint wrote (restore or retrain it)") from e
     if suite is not None and mcfg.suite != suite:
-        raise CheckpointError(f"{path}: checkpoint was trained for suite {mcfg.suite!r}, not {suite!r}")
+        raise CheckpointError(f"{path}: checkpoint was trained for suite {mcfg.suite!r}, not {suite!r}; valid: a "
+                              f"checkpoint of suite {suite!r}")
     if action_dim is not None and mcfg.action_dim != action_dim:
-        raise CheckpointError(f"{path}: checkpoint has action_dim {mcfg.action_dim}, the suite needs {action_dim}")
+        raise CheckpointError(f"{path}: checkpoint has action_dim {mcfg.action_dim}, the suite needs {action_dim}; "
+                              f"valid: a checkpoint with action_dim {action_dim}")
     if atok.action_dim != mcfg.action_dim:
-        raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}")
+        raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}; "
+                              "valid: a tokenizer of the model's action_dim")
     try:
         weights = load_file(str(w_file))
     except Exception as e:  # noqa: BLE001  safetensors raises several error types for damaged files
-        raise CheckpointError(f"{w_file}: cannot read weights ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"{w_file}: cannot read weights ({type(e).__name__}: {e}); valid: the "
+                              "model.safetensors save_checkpoint wrote (this one is damaged or cut short: restore "
+                              "or retrain it)") from e
     model = TokenModel(mcfg)
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as e:
-        raise CheckpointError(f"{w_file}: weights do not match config.json: {str(e).splitlines()[0]} ...") from e
+        raise CheckpointError(f"{w_file}: weights do not match config.json: {str(e).splitlines()[0]} ...; valid: "
+                              "the weights saved with that config.json") from e
     return model.to(dtype).eval(), atok, itok, cfg

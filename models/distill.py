@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -24,6 +25,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
+
+from suites.cli import Parser, command, int_at_least, number_in
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import action_tokens, build_samples, to_prefix, tokens_to_actions
@@ -55,7 +58,7 @@ def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx
                                     ("fixed_point", (n,), "i2"), ("gt", (n,), "i2"), ("teacher_l1", (), "f4")):
                 f.create_dataset(name, (0, *shape), maxshape=(None, *shape), dtype=dt, chunks=True)
         elif not np.array_equal(f["planned"][:], idx):
-            raise TrajectoryFileError(f"{path} was started on other samples; delete it or pass another --traj")
+            raise TrajectoryFileError(f"{path} was started on other samples; valid: another --traj, or delete it")
         done = f["sample"].shape[0]
         bar = tqdm(total=len(idx), initial=done, desc="jacobi trajectories", mininterval=2)
         for s in range(done, len(idx), batch):
@@ -81,17 +84,17 @@ def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx
 
 def load_trajectories(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
-        raise TrajectoryFileError(f"trajectory file missing: {path}; run `python -m models.distill --stage "
-                                  "trajectories` first (it resumes where it stopped)")
+        raise TrajectoryFileError(f"trajectory file missing: {path}; valid: the file `python -m models.distill "
+                                  "--stage trajectories` writes (run it first; it resumes where it stopped)")
     try:
         with h5py.File(path, "r") as f:
             if not f.attrs.get("complete", False):
                 raise TrajectoryFileError(f"{path} is incomplete ({f['sample'].shape[0]} of {len(f['planned'])} "
-                                          "samples); rerun the trajectories stage to finish it")
+                                          "samples); valid: a finished file (rerun the trajectories stage)")
             return {k: f[k][:] for k in ("sample", "passes", "trajectory", "fixed_point", "gt", "teacher_l1")}
     except (OSError, KeyError) as e:
-        raise TrajectoryFileError(f"{path}: corrupt trajectory file ({type(e).__name__}: {e}); delete it and rerun "
-                                  "the trajectories stage") from e
+        raise TrajectoryFileError(f"{path}: corrupt trajectory file ({type(e).__name__}: {e}); valid: a file the "
+                                  "trajectories stage wrote (delete this one and rerun it)") from e
 
 
 def with_student_states(traj: dict[str, np.ndarray], states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -100,8 +103,8 @@ def with_student_states(traj: dict[str, np.ndarray], states: dict[str, np.ndarra
     is mostly right, a few translation tokens off), which the teacher's trajectories rarely contain; they join L_C
     with the teacher's fixed point, labels and distances, so L_AR and delta_max see each sample the same way."""
     if not np.array_equal(states["sample"], traj["sample"]):
-        raise TrajectoryFileError("the student-state trajectories cover other samples than the teacher's; collect "
-                                  "both with the same --data and --every")
+        raise TrajectoryFileError("the student-state trajectories cover other samples than the teacher's; valid: "
+                                  "both collected with the same --data and --every")
     extra = {k: (states[k] if k in ("passes", "trajectory") else traj[k]) for k in traj}
     return {k: np.concatenate([traj[k], extra[k]]) for k in traj}
 
@@ -164,6 +167,19 @@ def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path
         raise ValueError(f"{what}: its model or action tokenizer differs from {teacher_path}'s; valid: {valid}")
 
 
+def require_student_of(init_path: Path, init_cfg: dict, teacher_path: Path) -> None:
+    """--init continues a student of the teacher being distilled, not of another one."""
+    init_teacher = init_cfg.get("record", {}).get("teacher")
+    if init_teacher is not None and Path(init_teacher).resolve() != Path(teacher_path).resolve():
+        raise ValueError(f"--init {init_path} was distilled from {init_teacher}, not from {teacher_path}; valid: a "
+                         "student of the teacher being distilled")
+
+
+def states_file(traj_path: Path, model_path: Path) -> Path:
+    """Where --student-states keeps that model's trajectories, beside the teacher's."""
+    return traj_path.with_name(f"{traj_path.stem}_states_{model_path.name}.h5")
+
+
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
@@ -181,10 +197,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     init_chain = None
     if init_path is not None:
         require_same_shape(f"--init {init_path}", student, init_tok, teacher_model, atok, teacher_path)
-        init_teacher = icfg.get("record", {}).get("teacher")
-        if init_teacher is not None and Path(init_teacher).resolve() != Path(teacher_path).resolve():
-            raise ValueError(f"--init {init_path} was distilled from {icfg['record']['teacher']}, not from "
-                             f"{teacher_path}; valid: a student of the teacher being distilled")
+        require_student_of(init_path, icfg, teacher_path)
         # the chain of students this one continues, so the record says how many steps and which w came before
         init_chain = {k: icfg.get("record", {}).get(k) for k in ("w", "steps", "labels", "trajectories", "git_rev",
                                                                  "init", "init_record")}
@@ -256,8 +269,9 @@ def teacher_folder(suite: str, teacher: str) -> Path:
     return p if p.is_dir() else Path("models/checkpoints") / suite / teacher
 
 
+@command
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--stage", choices=("all", "trajectories", "train"), default="all")
     ap.add_argument("--teacher", help="a folder, or a name shipped for the suite (models/checkpoints/<suite>/NAME); "
@@ -265,50 +279,51 @@ def main(argv=None):
     ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
     ap.add_argument("--traj", help="trajectory file (default runs/distill/<suite>/trajectories.h5)")
     ap.add_argument("--out", help="default models/checkpoints/<suite>/student")
-    ap.add_argument("--every", type=int, default=2, help="use every k-th training step as an observation")
-    ap.add_argument("--steps", type=int, default=2500)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--w", type=float, default=1.0, help="weight of L_AR")
+    ap.add_argument("--every", type=int_at_least(1), default=2, help="use every k-th training step as an observation")
+    ap.add_argument("--steps", type=int_at_least(1), default=2500)
+    ap.add_argument("--batch", type=int_at_least(1), default=64)
+    ap.add_argument("--lr", type=number_in(0, lo_open=True), default=1e-3)
+    ap.add_argument("--w", type=number_in(0), default=1.0, help="weight of L_AR")
     ap.add_argument("--labels", choices=LABELS, default="mixed")
     ap.add_argument("--no-consistency", action="store_true", help="ablation: L_AR only")
     ap.add_argument("--target", choices=TARGETS, default="student",
                     help="L_C's target given Y*: the stop-gradient student (the seed's Eq. 5) or the frozen teacher")
-    ap.add_argument("--delta-quantile", type=float, default=0.9,
+    ap.add_argument("--delta-quantile", type=number_in(0, 1), default=0.9,
                     help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
     ap.add_argument("--init", help="stage 2: start the student from this student of the same teacher (a folder "
                                    "or a shipped name) instead of the teacher")
     ap.add_argument("--student-states", help="also collect this student's Jacobi trajectories on the same "
                                              "observations; its intermediate states join L_C's (not the seed's)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--save-every", type=int, default=250, help="stage 2: write the training state every N steps")
+    ap.add_argument("--threads", type=int_at_least(0), default=0)
+    ap.add_argument("--save-every", type=int_at_least(0), default=250,
+                    help="stage 2: write the training state every N steps")
     ap.add_argument("--resume", action="store_true", help="stage 2: continue an interrupted training")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     from suites.collect import load_demos
+    from .checks import check_distill
     teacher_path = teacher_folder(a.suite, a.teacher or "teacher")
-    teacher, atok, itok, tcfg = load_checkpoint(teacher_path, suite=a.suite)
+    traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
+    out = Path(a.out or f"models/checkpoints/{a.suite}/student")
+    state_path = Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt")
+    # every path and option checked before any work; the teacher loaded there is the one used
+    teacher, atok, itok, tcfg = check_distill(a, teacher_path, traj_path, out, state_path)
     demos = load_demos(a.data or f"data/{a.suite}_demos.hdf5")   # one file or comma-separated files
     obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])
     data = build_samples(demos, teacher.cfg.chunk, itok, obs_keys)
     train_idx, val_idx = split_samples(data, tcfg["record"], a.every)
     gt = action_tokens(atok, data["actions"])
-    traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
     states_path = None
     if a.student_states:
         states_model_path = teacher_folder(a.suite, a.student_states)
-        states_path = traj_path.with_name(f"{traj_path.stem}_states_{states_model_path.name}.h5")
+        states_path = states_file(traj_path, states_model_path)
     if a.stage in ("all", "trajectories"):
         collect_trajectories(teacher, atok, data, gt, train_idx, traj_path, seed=a.seed)
         if states_path is not None:
-            smodel, stok, _, _ = load_checkpoint(states_model_path)
-            try:
-                require_same_shape(f"--student-states {states_model_path}", smodel, stok, teacher, atok, teacher_path)
-            except ValueError as e:
-                raise SystemExit(f"error: {e}") from None
+            smodel = load_checkpoint(states_model_path)[0]      # its shape was checked against the teacher's
             # other random guesses than the teacher's, so row 0 is not the teacher's row 0 again
             collect_trajectories(smodel.eval(), atok, data, gt, train_idx, states_path, seed=a.seed + 7919)
     if a.stage in ("all", "train"):
@@ -319,14 +334,15 @@ def main(argv=None):
             states = load_trajectories(states_path)
             traj = with_student_states(traj, states)
             extra.update(student_states=str(states_path), student_states_mean_passes=float(states["passes"].mean()))
-        rec = train_student(teacher_path, Path(a.out or f"models/checkpoints/{a.suite}/student"), data, traj,
+        rec = train_student(teacher_path, out, data, traj,
                             val_idx, a.steps, a.batch, a.lr, a.w, a.labels, not a.no_consistency,
                             a.delta_quantile, a.seed, extra,
-                            state_path=Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt"),
+                            state_path=state_path,
                             save_every=a.save_every, resume=a.resume, target=a.target,
                             init_path=teacher_folder(a.suite, a.init) if a.init else None)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -14,6 +15,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
+
+from suites.cli import Parser, command, int_at_least, number_in, refusing
 
 from .checkpoint import save_checkpoint
 from .data import action_tokens, build_samples, to_prefix
@@ -97,31 +100,32 @@ def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: in
     return {"loss": loss / n, "token_acc": acc / n}
 
 
+@command
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
     ap.add_argument("--out", help="checkpoint folder (default models/checkpoints/<suite>/teacher)")
     ap.add_argument("--config", help="a documented second config of the suite (see SUITE_CONFIGS), e.g. state")
-    ap.add_argument("--steps", type=int)
-    ap.add_argument("--batch", type=int)
-    ap.add_argument("--lr", type=float)
-    ap.add_argument("--d-model", type=int)
-    ap.add_argument("--layers", type=int)
-    ap.add_argument("--heads", type=int)
+    ap.add_argument("--steps", type=int_at_least(1))
+    ap.add_argument("--batch", type=int_at_least(1))
+    ap.add_argument("--lr", type=number_in(0, lo_open=True))
+    ap.add_argument("--d-model", type=int_at_least(1))
+    ap.add_argument("--layers", type=int_at_least(1))
+    ap.add_argument("--heads", type=int_at_least(1))
     ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio; "
                                   "prev_action (with proprio) adds the action executed before the chunk")
-    ap.add_argument("--prev-action-dropout", type=float,
+    ap.add_argument("--prev-action-dropout", type=number_in(0, 1, hi_open=True),
                     help="share of training samples whose prev_action input is zeroed (default 0)")
     ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
                     help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
                                    "normalisation (e.g. to continue on more demonstrations); the model config must match")
-    ap.add_argument("--val-share", type=float, default=0.1)
+    ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
-    ap.add_argument("--eval-every", type=int, default=500)
-    ap.add_argument("--save-every", type=int, default=500,
+    ap.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0 = torch default)")
+    ap.add_argument("--eval-every", type=int_at_least(1), default=500)
+    ap.add_argument("--save-every", type=int_at_least(0), default=500,
                     help="every N steps write the checkpoint so far (record marks it partial) and the training state")
     ap.add_argument("--resume", action="store_true", help="continue from the training state of an interrupted run")
     ap.add_argument("--state", help="training-state file (default runs/train/<suite>_<out folder name>.pt)")
@@ -129,7 +133,9 @@ def main(argv=None):
 
     from suites import get_suite
     from suites.collect import load_demos
-    suite = get_suite(a.suite)
+    from .checks import check_train
+    with refusing():
+        suite = get_suite(a.suite)
     if a.suite not in SUITE_DEFAULTS:
         raise SystemExit(f"no training defaults for suite {a.suite!r}; valid: {', '.join(SUITE_DEFAULTS)}")
     d = dict(SUITE_DEFAULTS[a.suite])
@@ -137,7 +143,7 @@ def main(argv=None):
     if a.config:
         if (a.suite, a.config) not in SUITE_CONFIGS:
             valid = [c for s, c in SUITE_CONFIGS if s == a.suite]
-            raise SystemExit(f"no config {a.config!r} for suite {a.suite!r}; valid: {', '.join(valid) or 'none'}")
+            raise SystemExit(f"no config {a.config!r} for suite {a.suite!r}; valid: {', '.join(valid) or 'none here: omit --config'}")
         d.update(SUITE_CONFIGS[(a.suite, a.config)])
         default_out = d.pop("out")
     for k in ("steps", "batch", "lr"):
@@ -150,15 +156,14 @@ def main(argv=None):
         d["obs_keys"] = tuple(a.obs.split(","))
     if a.state_encoder:
         d["state_encoder"] = a.state_encoder
-    if a.prev_action_dropout is not None:
-        if not 0 <= a.prev_action_dropout < 1:
-            raise SystemExit(f"--prev-action-dropout must be in [0, 1), got {a.prev_action_dropout}")
+    if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
     if a.threads:
         torch.set_num_threads(a.threads)
     data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files
     out = Path(a.out or f"models/checkpoints/{a.suite}/{default_out}")
     state_path = Path(a.state or f"runs/train/{a.suite}_{out.name}.pt")
+    check_train(a, d["obs_keys"], data_path, out, state_path)    # every path and option, before any work
     torch.manual_seed(a.seed)
 
     demos = load_demos(data_path)
@@ -177,7 +182,9 @@ def main(argv=None):
     tokens = action_tokens(action_tok, data["actions"])
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=d["lr"], weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"], pct_start=max(0.05, 2.0 / d["steps"]))
+    # capped below 0.5 as in distill: at 1 or 2 steps 2 / steps leaves OneCycleLR an empty phase (division by zero)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"],
+                                                pct_start=min(0.45, max(0.05, 2.0 / d["steps"])))
     g = torch.Generator().manual_seed(a.seed)
     print(f"{len(demos)} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
           f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
@@ -230,6 +237,7 @@ def main(argv=None):
     rec = record(partial=False)
     save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
     print(f"saved {out} after {rec['train_wall_s']} s")
+    return 0
 
 
 def warm_start(model, path, suite: str):
@@ -241,7 +249,8 @@ def warm_start(model, path, suite: str):
     diff = {k: (have[k], want[k]) for k in want if want[k] != have[k]}
     if diff:
         raise SystemExit(f"--init {path}: its model config differs from this run's: "
-                         + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items()))
+                         + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items())
+                         + "; valid: a checkpoint of this run's model config (flags and data as it was trained)")
     model.load_state_dict(init.state_dict())
     rec = cfg.get("record", {})
     return atok, {"path": str(path), "git_rev": rec.get("git_rev"), "data": rec.get("data"),
@@ -261,15 +270,16 @@ def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, hist
 
 
 def load_train_state(path: Path, model, opt, sched, gen, hyper, seed):
-    if not path.is_file():
-        raise SystemExit(f"--resume: no training state at {path} (it is written every --save-every steps)")
+    from .checks import resume_state
+    resume_state(path)
     try:
         st = torch.load(path, weights_only=False)
     except Exception as e:  # noqa: BLE001
-        raise SystemExit(f"--resume: training state {path} is unreadable ({e}); delete it to start over")
+        raise SystemExit(f"--resume: training state {path} is unreadable ({e}); valid: a state torch.save wrote "
+                         "(delete this one to start over)")
     if st["hyper"] != hyper or st["seed"] != seed:
         raise SystemExit(f"--resume: {path} was written with other settings (hyper {st['hyper']}, seed {st['seed']}); "
-                         f"now hyper {hyper}, seed {seed}")
+                         f"now hyper {hyper}, seed {seed}; valid: the settings of the interrupted run, or no --resume")
     model.load_state_dict(st["model"])
     opt.load_state_dict(st["opt"])
     sched.load_state_dict(st["sched"])
@@ -279,4 +289,4 @@ def load_train_state(path: Path, model, opt, sched, gen, hyper, seed):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -24,7 +24,7 @@ def episode_seed(suite: str, task: str, split: str, episode: int) -> int:
     if split not in SPLIT_OFFSETS:
         raise ValueError(f"unknown split {split!r}; valid: {sorted(SPLIT_OFFSETS)}")
     if episode < 0 or episode >= 1_000_000:
-        raise ValueError(f"episode index {episode} out of range [0, 1000000)")
+        raise ValueError(f"episode index {episode} out of range; valid: 0..999999")
     task_salt = zlib.crc32(f"{suite}/{task}".encode()) % 1000
     return SPLIT_OFFSETS[split] + episode * 1000 + task_salt
 
@@ -62,6 +62,6 @@ class Suite:
     def seed(self, task: str, split: str, episode: int) -> int:
         self.task(task)
         if self.n_init_states is not None and split == "eval" and not 0 <= episode < self.n_init_states:
-            raise ValueError(f"initial-state index {episode} out of range for suite {self.name!r}: "
-                             f"valid 0..{self.n_init_states - 1}")
+            raise ValueError(f"initial-state index {episode} out of range for suite {self.name!r}; "
+                             f"valid: 0..{self.n_init_states - 1}")
         return episode_seed(self.name, task, split, episode)

@@ -24,7 +24,6 @@ Resumable: per-task progress is stored in the file after every episode; rerunnin
 """
 from __future__ import annotations
 
-import argparse
 import datetime as _dt
 import json
 import os
@@ -38,6 +37,7 @@ import h5py
 import numpy as np
 
 from . import get_suite
+from .cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
 
 
 def stats_path(out_path: str | os.PathLike) -> Path:
@@ -123,33 +123,40 @@ def _write_stats(f: h5py.File, stats: dict) -> None:
     ds[:] = b
 
 
+def check_resumable(out: Path, suite, post_success_steps: int, noise=None, images: bool = True) -> None:
+    """An existing output file is resumed only if it is a collection of this suite made the same way; read-only,
+    so a refusal leaves it as it was."""
+    if not h5py.is_hdf5(out):
+        raise ValueError(f"{out} exists and is not an HDF5 file; valid: a collection to resume, --overwrite, or "
+                         "another --out")
+    with h5py.File(out, "r") as f:
+        if f.attrs.get("suite") != suite.name or "data" not in f:
+            raise ValueError(f"{out} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}; "
+                             f"valid: another --out or --overwrite")
+        data = f["data"]
+        old = int(data.attrs.get("post_success_steps", post_success_steps))
+        if old != post_success_steps:
+            raise ValueError(f"{out} was collected with post_success_steps={old}; valid: the same value to resume, "
+                             f"or --overwrite")
+        old_noise = json.loads(data.attrs.get("action_noise", "null"))
+        if old_noise != (None if noise is None else list(noise)):
+            raise ValueError(f"{out} was collected with action noise {old_noise}; valid: the same --noise to resume, "
+                             f"or another --out")
+        old_images = bool(data.attrs.get("images", True))
+        if old_images != images:
+            raise ValueError(f"{out} was collected {'with' if old_images else 'without'} camera images; valid: "
+                             f"{'no --no-images' if old_images else '--no-images'} to resume, or another --out")
+
+
 def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
                  images: bool = True) -> h5py.File:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and overwrite:
         out.unlink()
     if out.exists():
+        check_resumable(out, suite, post_success_steps, noise, images)
         f = h5py.File(out, "a")
-        if f.attrs.get("suite") != suite.name:
-            f.close()
-            raise ValueError(f"{out} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}; "
-                             f"use another --out or --overwrite")
         data = f["data"]
-        old = int(data.attrs.get("post_success_steps", post_success_steps))
-        if old != post_success_steps:
-            f.close()
-            raise ValueError(f"{out} was collected with post_success_steps={old}; resume with the same value "
-                             f"or use --overwrite")
-        old_noise = json.loads(data.attrs.get("action_noise", "null"))
-        if old_noise != (None if noise is None else list(noise)):
-            f.close()
-            raise ValueError(f"{out} was collected with action noise {old_noise}; resume with the same --noise "
-                             f"or use another --out")
-        old_images = bool(data.attrs.get("images", True))
-        if old_images != images:
-            f.close()
-            raise ValueError(f"{out} was collected {'with' if old_images else 'without'} camera images; resume "
-                             f"{'without --no-images' if old_images else 'with --no-images'} or use another --out")
         for name in demo_names(data):   # drop demos whose writing was interrupted
             if not data[name].attrs.get("complete", False):
                 del data[name]
@@ -238,18 +245,8 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     for policies on object state; the file records it and resumes only the same way."""
     from tqdm import tqdm
 
-    suite = get_suite(suite_name)
-    if noise is not None:
-        noise = [float(x) for x in noise]
-        if len(noise) != suite.action_dim or min(noise) < 0:
-            raise ValueError(f"noise needs {suite.action_dim} non-negative stds (one per action dimension), "
-                             f"got {noise}")
-    if not images and not suite.has_image:
-        raise ValueError(f"suite {suite_name!r} has no camera images; drop --no-images")
-    task_names = list(tasks) if tasks else list(suite.tasks)
-    for t in task_names:
-        suite.task(t)                       # KeyError listing valid names before any work
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
+    suite, task_names, noise = check_collect(suite_name, tasks, out, overwrite, post_success_steps, noise, images)
     max_attempts = int(np.ceil(max_attempts_factor * n_demos))
 
     f = open_output(out, suite, overwrite, post_success_steps, noise, images)
@@ -309,6 +306,49 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     return summary
 
 
+def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_success_steps: int, noise=None,
+                  images: bool = True):
+    """Everything `collect` checks before it writes: -> (suite, task names, noise as floats or None)."""
+    suite = get_suite(suite_name)
+    if noise is not None:
+        noise = [float(x) for x in noise]
+        if len(noise) != suite.action_dim or min(noise) < 0:
+            raise ValueError(f"noise {noise} ({len(noise)} value(s)); valid: {suite.action_dim} non-negative stds "
+                             "(one per action dimension)")
+    if not images and not suite.has_image:
+        raise ValueError(f"suite {suite_name!r} has no camera images; valid: no --no-images")
+    task_names = list(tasks) if tasks else list(suite.tasks)
+    for t in task_names:
+        suite.task(t)                       # KeyError listing valid names before any work
+    if len(set(task_names)) < len(task_names):
+        raise ValueError(f"tasks {','.join(task_names)} name a task twice; valid: each task once")
+    output_path("--out", out, kind="file")
+    if out.exists() and not overwrite:
+        check_resumable(out, suite, post_success_steps, noise, images)
+    return suite, task_names, noise
+
+
+def check_demo_file(path, obs_keys=None) -> int:
+    """A demonstration file a command is about to read: there, HDF5, with demos under data/ and the observation
+    keys the model perceives (checked on the first demo; raises with what is valid). -> how many demos it holds."""
+    path = Path(path)
+    made_by = f"an HDF5 file of demonstrations (`python -m suites.collect --suite <suite> --out {path}` writes one)"
+    if not path.is_file():
+        raise FileNotFoundError(f"demonstration file {path} does not exist; valid: {made_by}")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"{path} is not an HDF5 file; valid: {made_by}")
+    with h5py.File(path, "r") as f:
+        names = demo_names(f["data"]) if isinstance(f.get("data"), h5py.Group) else []
+        if not names:
+            raise ValueError(f"{path} holds no demonstrations (no data/demo_* groups); valid: {made_by}")
+        have = sorted(f["data"][names[0]]["obs"].keys()) if "obs" in f["data"][names[0]] else []
+    missing = [k for k in (obs_keys or ()) if k != "prev_action" and k not in have]
+    if missing:
+        raise KeyError(f"{path}: its demonstrations have no observation {', '.join(missing)}; valid: keys "
+                       f"it has ({', '.join(have)}), or demonstrations collected with them")
+    return len(names)
+
+
 def load_demos(path: str | os.PathLike | list, tasks: Iterable[str] | None = None,
                obs_keys: Iterable[str] | None = None) -> list[dict[str, Any]]:
     """Read demos as [{name, obs: {key: array}, actions, task, instruction, seed, success}].
@@ -321,9 +361,7 @@ def load_demos(path: str | os.PathLike | list, tasks: Iterable[str] | None = Non
         parts = list(path) if isinstance(path, (list, tuple)) else [q for q in str(path).split(",") if q]
         return [d for q in parts for d in load_demos(q, tasks, obs_keys)]
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"demonstration file {path} does not exist; collect it with "
-                                f"`python -m suites.collect --suite <suite> --demos 50 --out {path}`")
+    check_demo_file(path)
     want_tasks = set(tasks) if tasks is not None else None
     keys = list(obs_keys) if obs_keys is not None else None
     out = []
@@ -360,15 +398,19 @@ def _attr_str(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = Parser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suite", required=True)
-    p.add_argument("--demos", type=int, default=50, help="successful demos per task")
+    p.add_argument("--demos", type=int_at_least(1), default=50, help="successful demos per task")
     p.add_argument("--tasks", default="", help="comma-separated task names (default: all)")
     p.add_argument("--out", default=None, help="output HDF5 (default data/<suite>_demos.hdf5)")
-    p.add_argument("--seed-offset", type=int, default=0, help="first demo-split episode index for new tasks")
-    p.add_argument("--max-attempts-factor", type=float, default=3.0, help="give up after factor*demos attempts")
-    p.add_argument("--post-success-steps", type=int, default=0, help="extra steps kept after first success")
+    p.add_argument("--seed-offset", type=int_at_least(0), default=0,
+                   help="first demo-split episode index for new tasks")
+    p.add_argument("--max-attempts-factor", type=number_in(0, lo_open=True), default=3.0,
+                   help="give up after factor*demos attempts")
+    p.add_argument("--post-success-steps", type=int_at_least(0), default=0,
+                   help="extra steps kept after first success")
     p.add_argument("--overwrite", action="store_true", help="delete an existing output file instead of resuming")
     p.add_argument("--noise", help="DART noise injection: comma-separated std per action dimension, added to the "
                                    "executed action only (the demo records the expert's action)")
@@ -379,9 +421,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         noise = [float(x) for x in a.noise.split(",")] if a.noise else None
     except ValueError:
-        p.error(f"--noise takes comma-separated numbers, got {a.noise!r}")
+        raise Refused(f"--noise {a.noise!r}", "comma-separated numbers, one std per action dimension") from None
     tasks = [t.strip() for t in a.tasks.split(",") if t.strip()] or None
     out = a.out or f"data/{a.suite}_demos.hdf5"
+    with refusing():                    # before the output file is created or opened for writing
+        check_collect(a.suite, tasks, Path(out), a.overwrite, a.post_success_steps, noise, not a.no_images)
     import time
     t0 = time.time()
     summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,

@@ -154,9 +154,9 @@ def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeyp
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["--suite", "atari"], "unknown suite 'atari'; valid: metaworld"),
-    (["--tasks", "fly"], "unknown task 'fly' in suite 'metaworld'; valid: reach"),
-    (["--decoder", "beam"], "unknown decoder 'beam'; valid: ar, ceed, consistency"),
+    (["--suite", "atari"], "unknown suite 'atari' — valid: metaworld"),
+    (["--tasks", "fly"], "unknown task 'fly' in suite 'metaworld' — valid: reach"),
+    (["--decoder", "beam"], "unknown decoder 'beam' — valid: ar, ceed, consistency"),
     (["--decoder", "early_exit", "--sigma", "0", "--model", "teacher"], "positive integer"),
     (["--decoder", "ar", "--sigma", "8"], "no option(s) ['sigma']"),
     (["--methods", "jacobi(init=zeros"], "bad method 'jacobi(init=zeros'"),
@@ -164,8 +164,8 @@ def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeyp
     (["--methods", "early_exit(sigma=0)@teacher"], "positive integer"),
     (["--methods", "ar@teacher", "ar@teacher"], "names a method twice"),
     (["--methods", "ar@teacher", "--preset", "bench"], "not both"),
-    (["--decoder", "ar", "--execute", "5"], "decodes 4-step chunks; valid 1..4"),
-    (["--decoder", "ar", "--execute", "0"], "decodes 4-step chunks; valid 1..4"),
+    (["--decoder", "ar", "--execute", "5"], "decodes 4-step chunks — valid: 1..4"),
+    (["--decoder", "ar", "--execute", "0"], "--execute 0 is out of range — valid: an integer >= 1"),
 ])
 def test_clear_errors(args, needle, capsys):
     rc = bench_run.main(["--workers", "1", *args])

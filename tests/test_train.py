@@ -44,14 +44,14 @@ def test_resume_continues_bit_for_bit(demo_files, tmp_path):
     assert [h["val_loss"] for h in rec_a["history"]] == [h["val_loss"] for h in rec_b["history"]]
 
 
-def test_resume_refuses_other_settings_or_missing_state(demo_files, tmp_path):
+def test_resume_refuses_other_settings_or_missing_state(demo_files, tmp_path, capsys):
     common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "3", "--out", str(tmp_path / "m"),
               "--state", str(tmp_path / "s.pt")]
-    with pytest.raises(SystemExit, match="no training state"):
-        train.main([*common, "--resume"])
-    train.main(common)
-    with pytest.raises(SystemExit, match="other settings"):
-        train.main([*common, "--lr", "0.01", "--resume"])
+    assert train.main([*common, "--resume"]) == 2
+    assert "error: --resume: no training state" in capsys.readouterr().err
+    assert train.main(common) == 0
+    assert train.main([*common, "--lr", "0.01", "--resume"]) == 2
+    assert "other settings" in capsys.readouterr().err
 
 
 def test_state_vectors_of_different_tasks_are_zero_padded():
@@ -148,7 +148,7 @@ def test_object_tokens_reach_the_logits_and_are_checked():
     assert policy.act(obs).shape == (c.chunk, c.action_dim)
 
 
-def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_files, tmp_path):
+def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_files, tmp_path, capsys):
     common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "0"]
     train.main([*common, "--out", str(tmp_path / "a")])
     train.main([*common, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a"), "--lr", "1e-9",
@@ -162,15 +162,15 @@ def test_warm_start_keeps_tokenizer_and_weights_and_refuses_other_configs(demo_f
     train.main([*common, "--out", str(tmp_path / "d"), "--init", str(tmp_path / "b")])
     chain = json.loads((tmp_path / "d" / "config.json").read_text())["record"]["init_from"]
     assert chain["path"] == str(tmp_path / "b") and chain["init_from"]["path"] == str(tmp_path / "a")
-    with pytest.raises(SystemExit, match="d_model 32 there vs 16 here"):
-        train.main([*common, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "a"), "--d-model", "16"])
+    assert train.main([*common, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "a"), "--d-model", "16"]) == 2
+    assert "d_model 32 there vs 16 here" in capsys.readouterr().err and not (tmp_path / "c").exists()
 
 
-def test_prev_action_config_trains_and_dropout_is_range_checked(demo_files, tmp_path):
+def test_prev_action_config_trains_and_dropout_is_range_checked(demo_files, tmp_path, capsys):
     common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "0", "--obs",
               "state,proprio,prev_action"]
     train.main([*common, "--out", str(tmp_path / "m"), "--prev-action-dropout", "0.5"])
     cfg = json.loads((tmp_path / "m" / "config.json").read_text())
     assert cfg["model"]["prev_action"] and cfg["record"]["hyper"]["prev_action_dropout"] == 0.5
-    with pytest.raises(SystemExit, match=r"must be in \[0, 1\)"):
-        train.main([*common, "--out", str(tmp_path / "n"), "--prev-action-dropout", "1"])
+    assert train.main([*common, "--out", str(tmp_path / "n"), "--prev-action-dropout", "1"]) == 2
+    assert "--prev-action-dropout 1 is out of range — valid: a number >= 0 and < 1" in capsys.readouterr().err

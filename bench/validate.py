@@ -1,0 +1,123 @@
+"""What bench.run checks in the driver before it writes anything (DESIGN.md, "Execution"): the suite, tasks and
+episode range; flags that would be silently ignored; the run folder and --resume; and every method against its own
+model: each checkpoint is loaded once here, each decoder's options resolved against it, the execution horizon
+checked against its chunk. Workers then load the folders validated here. A refusal is `suites.cli.Refused`.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from decoders import get_decoder
+from suites.cli import Refused, output_path, refusal, refusing
+
+from .methods import CHECKPOINTS, checkpoint_path
+from .policy import check_execute
+
+DECODER_FLAGS = (("sigma", "--sigma"), ("init", "--init"), ("fastv_k", "--fastv-k"), ("fastv_ratio", "--fastv-ratio"))
+EPISODE_LIMIT = 1_000_000        # suites.base.episode_seed's range
+
+
+def check_args(a):
+    """-> (suite, tasks). The checks that need no model and no run folder."""
+    from suites import get_suite
+    with refusing():
+        suite = get_suite(a.suite)
+        tasks = a.tasks.split(",") if a.tasks else list(suite.tasks)
+        for t in tasks:
+            suite.task(t)
+    if len(set(tasks)) < len(tasks):
+        raise Refused(f"--tasks {a.tasks} names a task twice", "each task once, comma-separated")
+    last = a.first_episode + a.episodes - 1
+    limit = suite.n_init_states or EPISODE_LIMIT
+    if last >= limit:
+        kind = f"the suite's {limit} fixed initial states" if suite.n_init_states else "the episode index range"
+        raise Refused(f"--first-episode {a.first_episode} --episodes {a.episodes} reaches episode {last}, past {kind}",
+                      f"--first-episode + --episodes <= {limit}")
+    given = [flag for key, flag in DECODER_FLAGS if getattr(a, key) is not None]
+    if a.decoder is not None:
+        given.insert(0, "--decoder")
+    if (a.preset or a.methods) and given:
+        raise Refused(f"{', '.join(given)} with --{'preset' if a.preset else 'methods'} would be ignored",
+                      "options inside each method, e.g. --methods 'early_exit(sigma=8)@student', or --decoder "
+                      "with its flags and no --preset/--methods")
+    if a.methods and a.model:
+        raise Refused("--model with --methods would be ignored", "the model after each method's @, e.g. 'ar@teacher'")
+    if a.resume and not a.out:
+        raise Refused("--resume without --out", "--out naming the folder of the run to complete")
+    return suite, tasks
+
+
+def check_run_folder(a, out: Path, labels: list[str]) -> None:
+    """--out must be a folder; a run already there needs --resume, and --resume needs the same run."""
+    output_path("--out", out)
+    if (out / "episodes.jsonl").exists() and not a.resume:
+        raise Refused(f"--out {out} already holds a run", "--resume to complete it, or another --out")
+    meta = out / "meta.json"
+    if not (a.resume and meta.exists()):
+        return
+    try:
+        old = json.loads(meta.read_text())["config"]
+        was = (old["suite"], old["methods"], old.get("execute"))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise Refused(f"--resume: {meta} cannot be read ({type(e).__name__})",
+                      "a meta.json written by bench.run, or another --out") from e
+    if was != (a.suite, labels, a.execute):
+        raise Refused(f"--resume with another suite, method list or --execute than the run in {out} (was "
+                      f"{was[0]}: {was[1]}, execute {was[2]})",
+                      f"--suite {was[0]}, the methods {' '.join(was[1])}, --execute {was[2]}; or another --out")
+
+
+def check_models(suite, methods, execute: int | None) -> dict[str, str]:
+    """Load each method's checkpoint once, resolve its decoder's options against it and the execution horizon
+    against its chunk. -> {method label: the checkpoint folder validated} for the workers to load."""
+    from models.checkpoint import load_checkpoint
+    models, folders = {}, {}
+    for m in methods:
+        if m.policy != "token":
+            continue
+        path = checkpoint_path(suite.name, m.model)
+        if not path.is_dir():
+            shipped = sorted(p.parent.name for p in (CHECKPOINTS / suite.name).glob("*/config.json"))
+            raise Refused(f"method {m.label}: model {m.model!r} is neither a checkpoint shipped for suite "
+                          f"{suite.name!r} nor a folder", f"{', '.join(shipped)}, or a checkpoint folder")
+        key = path.resolve()
+        with refusing(f"method {m.label}: "):
+            if key not in models:
+                models[key] = load_checkpoint(key, suite=suite.name, action_dim=suite.action_dim)[0]
+        model = models[key]
+        resolve_on(model, m.decoder, m.opts, f"method {m.label}", m.model)
+        if execute is not None:
+            with refusing():
+                check_execute(execute, model.cfg.chunk, m.label)
+        folders[m.label] = str(key)
+    return folders
+
+
+def resolve_on(model, decoder: str, opts: dict, who: str, model_name: str = "") -> dict:
+    """A decoder's options resolved against the model it will run on; a refusal says the model's size, since an
+    option can be valid for one model and not another (FastV's k)."""
+    with refusing(f"{who}: "):
+        dec = get_decoder(decoder)
+    try:
+        return dec.resolve(model, **opts)
+    except ValueError as e:
+        bad = refusal(e)
+        which = f"its model {model_name}" if model_name else "the model"
+        raise Refused(f"{who}: {bad.what}", f"{bad.valid}; {which} has {model.n_layers} layers and "
+                      f"{model.tokens_per_chunk} tokens per chunk") from e
+
+
+def check_micro(model, methods, out: str | None) -> None:
+    """bench.micro: every method resolves on the model, and plain ar (what speedups divide by) is among them."""
+    if model.tokens_per_chunk < 2:
+        raise Refused(f"a chunk of {model.tokens_per_chunk} token", "--chunk x --action-dim >= 2 (block costs "
+                      "compare a 1-token and an n-1 token forward)")
+    for label, name, opts in methods:
+        resolve_on(model, name, opts, f"--methods {label}")
+    if not any(label == "ar" for label, _, _ in methods):
+        raise Refused(f"--methods {','.join(label for label, _, _ in methods)} has no ar",
+                      "a list that includes ar (every speedup is relative to it)")
+    if out:
+        output_path("--out", out)
+
