@@ -65,7 +65,8 @@ def check_run_folder(a, out: Path, labels: list[str]) -> None:
     if was != (a.suite, labels, a.execute):
         raise Refused(f"--resume with another suite, method list or --execute than the run in {out} (was "
                       f"{was[0]}: {was[1]}, execute {was[2]})",
-                      f"--suite {was[0]}, the methods {' '.join(was[1])}, --execute {was[2]}; or another --out")
+                      f"--suite {was[0]}, the methods {' '.join(was[1])}, "
+                      f"{'no --execute' if was[2] is None else f'--execute {was[2]}'}; or another --out")
 
 
 def check_models(suite, methods, execute: int | None) -> dict[str, str]:

@@ -9,6 +9,7 @@ from suites.cli import Refused, output_path, refusing
 
 from .checkpoint import load_checkpoint
 from .data import PREFIX_KEYS
+from .train import split_demos
 
 
 def known_suite(name: str) -> None:
@@ -38,12 +39,13 @@ def resume_state(path: Path) -> None:
 
 
 def check_train(a, obs_keys, data_path: str, out: Path, state_path: Path) -> None:
+    """models.train's inputs: the perception keys, the data files (and enough demos to train on after the
+    validation split), --init, the state to --resume, and where it writes."""
     unknown = [k for k in obs_keys if k not in PREFIX_KEYS]
     if unknown:
         raise Refused(f"--obs {','.join(obs_keys)}: unknown key(s) {', '.join(unknown)}",
                       f"comma-separated keys among {', '.join(PREFIX_KEYS)}")
     n_demos = demo_files("--data", data_path, obs_keys)
-    from .train import split_demos
     if n_demos - len(split_demos(n_demos, a.val_share, a.seed)) < 1:
         raise Refused(f"--data holds {n_demos} demonstration(s) and --val-share {a.val_share} holds them all out",
                       "more demonstrations than validation ones (at least 2 with --val-share > 0), or --val-share 0")

@@ -127,12 +127,15 @@ def _number(kind, lo=None, hi=None, lo_open=False, hi_open=False, note=""):
     def parse(s: str):
         try:
             v = kind(s)
+            if v != v:                        # nan passes every comparison below
+                raise ValueError(s)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{s!r} is not {name}; valid: {valid}") from None
-        if (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and (v >= hi if hi_open else v > hi)):
+        below = lo is not None and (v <= lo if lo_open else v < lo)
+        above = hi is not None and (v >= hi if hi_open else v > hi)
+        if below or above:
             raise argparse.ArgumentTypeError(f"{s} is out of range; valid: {valid}")
         return v
-    parse.__name__ = name
     return parse
 
 

@@ -166,7 +166,8 @@ def fake_run(folder: Path, methods=("ar@teacher",), execute=None, meta=None) -> 
 
 @pytest.mark.parametrize("argv,meta,needle", [
     (["--decoder", "jacobi", "--resume"], None, "--resume with another suite, method list or --execute than the run"),
-    (["--execute", "2", "--resume"], None, "(was metaworld: ['ar@teacher'], execute None) — valid: --suite metaworld"),
+    (["--execute", "2", "--resume"], None,
+     "(was metaworld: ['ar@teacher'], execute None) — valid: --suite metaworld, the methods ar@teacher, no --execute"),
     (["--resume"], "{not json", "meta.json cannot be read (JSONDecodeError) — valid: a meta.json written by bench.run"),
     ([], None, "already holds a run — valid: --resume to complete it, or another --out"),
 ], ids=["another method list", "another --execute", "damaged meta.json", "a run there, no --resume"])
@@ -240,6 +241,7 @@ INTERP_CASES = [
     ("--alpha 1.5", [*INTERP, "--alpha", "1.5"], "--alpha 1.5 is out of range — valid: a number >= 0 and <= 1"),
     ("--alpha -0.1", [*INTERP, "--alpha=-0.1"], "--alpha -0.1 is out of range"),
     ("--alpha x", [*INTERP, "--alpha", "x"], "--alpha 'x' is not a number"),
+    ("--alpha nan", [*INTERP, "--alpha", "nan"], "--alpha 'nan' is not a number"),
     ("--a empty", [*INTERP, "--a", "{empty}"], "--a: checkpoint file missing"),
     ("--b truncated", [*INTERP, "--b", "{trunc}"], "trunc/model.safetensors: cannot read weights"),
     ("--b of the other suite", [*INTERP, "--b", "{libero_student}"], "trained for suite 'libero_long'"),
