@@ -143,11 +143,13 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
     if name == "bench":
         teacher = teacher or "teacher"
         ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", model=teacher)]
-        ms += [make_method(suite, "early_exit", {"sigma": s}, teacher) for s in (16, 12, 8, 4)]
+        # sigma 2 and 1 on the teacher too: the Table 7 grid stays complete beside CEED's 2 and 1 (our chunks
+        # converge in <= 7 passes, so only exit points below 4 bind)
+        ms += [make_method(suite, "early_exit", {"sigma": s}, teacher) for s in (16, 12, 8, 4, 2, 1)]
         ms.append(make_method(suite, "fastv", {"k": 2, "ratio": 0.5}, teacher))
         if has_student(suite) and teacher == student_teacher(suite):   # the student rows double as Table 7
             ms += [make_method(suite, "consistency")] + [make_method(suite, "ceed", {"sigma": s})
-                                                         for s in (16, 12, 8, 4)]
+                                                         for s in (16, 12, 8, 4, 2, 1)]
         return ms
     if name == "table7":
         if not has_student(suite):
@@ -156,6 +158,6 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
         ms = []
         for model in (teacher, "student"):
             ms.append(make_method(suite, "jacobi", model=model))
-            ms += [make_method(suite, "early_exit", {"sigma": s}, model) for s in (16, 12, 8, 4)]
+            ms += [make_method(suite, "early_exit", {"sigma": s}, model) for s in (16, 12, 8, 4, 3, 2, 1)]
         return [make_method(suite, "ar", model=teacher)] + ms
     raise KeyError(f"unknown preset {name!r}; valid: bench, table7")

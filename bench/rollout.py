@@ -7,7 +7,7 @@ import traceback
 
 import numpy as np
 
-DECODE_FIELDS = ("latency_s", "prefill_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
+DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
                  "agreement_ar", "action_l1_ar")
 
 
@@ -15,7 +15,7 @@ def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None 
                 warmup_calls: int = 0) -> tuple[dict, list[dict]]:
     max_steps = max_steps or task.max_steps
     decodes: list[dict] = []
-    steps, success, subgoals, error = 0, False, 0, None
+    steps, success, subgoals, error, calib = 0, False, 0, None, {}
     t0 = time.perf_counter()
     try:
         obs, info = env.reset(seed=seed)
@@ -25,6 +25,10 @@ def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None 
             warm_up(policy, _with_image(env, policy, obs), warmup_calls)
             policy.reset(task, seed)
             t0 = time.perf_counter()
+        if hasattr(policy, "calibrate"):           # the one-pass ceiling's parts, on this episode's first prefix
+            t_cal = time.perf_counter()
+            calib = {f"calib_{k}": v for k, v in policy.calibrate(_with_image(env, policy, obs)).items()}
+            t0 += time.perf_counter() - t_cal      # not part of the episode's wall time
         while steps < max_steps and not success:
             chunk = policy.act(_with_image(env, policy, obs))
             rec = policy.last or {}
@@ -50,7 +54,7 @@ def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None 
     if trace is not None:
         trace.close(success, error)
     return {"success": bool(success), "subgoals": int(subgoals), "n_subgoals": task.n_subgoals, "steps": steps,
-            "wall_s": wall, "loop_hz": steps / wall if wall > 0 else np.nan, "error": error}, decodes
+            "wall_s": wall, "loop_hz": steps / wall if wall > 0 else np.nan, "error": error, **calib}, decodes
 
 
 def _with_image(env, policy, obs):

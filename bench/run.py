@@ -71,9 +71,17 @@ def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
     _W["warm"].add(mi)
     key = {"method": method.label, "task": task_name, "episode": episode}
     ep = {"suite": suite.name, **key, "seed": seed, "decoder": method.alias or method.decoder,
-          "sigma": method.opts.get("sigma"), "model": method.model, "options": json.dumps(method.opts), **ep,
+          "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts), **ep,
           "worker_pid": os.getpid(), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     return ep, [{**key, **d} for d in decs]
+
+
+def _sigma(method) -> int | None:
+    """The method's exit point with the decoder's default filled in (early_exit without sigma= runs at 16)."""
+    if method.policy != "token":
+        return None
+    from decoders import get_decoder
+    return get_decoder(method.decoder).resolve(None, **method.opts).get("sigma")
 
 
 def _safe(s: str) -> str:

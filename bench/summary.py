@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .ceiling import ceiling_markdown, ceiling_meta, ceiling_table, with_shares
 from .env_info import footer
+from .frontier import frontier_plot, sigma_plot
 
 DEFINITIONS = """Metric definitions:
 - policy latency: wall time of one whole act() call (observation encoding, prefill, decoding, detokenizing), after
@@ -26,7 +28,16 @@ DEFINITIONS = """Metric definitions:
   keep it (predicted right "even if preceding tokens are incorrect", the seed's Section 5; includes fast-forwarded
   tokens and counts a chunk right after one pass as n-2, the first token coming from the prefill).
 - success = episodes whose success check held, with a 95% Wilson interval; subgoals = sub-goals reached per episode.
-- agreement = share of tokens equal to greedy AR's on the same prefix (only with --check-ar)."""
+- agreement = share of tokens equal to greedy AR's on the same prefix (only with --check-ar).
+- tok/s decode-only = action tokens / (policy latency - prefill time): the prefill excluded, as some papers report;
+  speedup decode-only divides by the reference AR row's. one_forward's prefill is its fused first pass.
+- chunk Hz = calls per second (1 / policy latency, mean over calls); action Hz = the Hz above.
+- one-pass ceiling = AR's call time / (prefill + one block pass of n-1 tokens + per-call overhead), per model, measured
+  in this run: prefill and block timed in the worker at each episode's start on its first observation (median of 5),
+  overhead = median latency - prefill - decode over the model's calls; AR's call time = tokens / the reference AR
+  row's mean tok/s. % of ceiling = speedup / ceiling. one_forward, which fuses its first pass into the prefill, can
+  exceed it.
+- one_forward iterations count its fused first pass (sigma = 1: one forward call in all, prefill included)."""
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -43,6 +54,9 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
     d = decs.copy()
     d["tok_s"] = d["tokens"] / d["latency_s"]
     d["hz"] = d["actions"] / d["latency_s"]
+    d["chunk_hz"] = 1.0 / d["latency_s"]
+    # decode only: the prefill excluded (runs recorded before prefill_s existed give NaN)
+    d["tok_s_decode"] = d["tokens"] / (d["latency_s"] - d["prefill_s"]) if "prefill_s" in d else math.nan
     rows = []
     for label, e in eps.groupby("method", sort=False):
         dd = d[d["method"] == label]
@@ -50,9 +64,11 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
         lo, hi = wilson(k, n)
         tok = dd["tok_s"][dd["tokens"] > 0]
         row = {"method": label, "decoder": e["decoder"].iloc[0], "sigma": e["sigma"].iloc[0],
-               "model": e["model"].iloc[0], "calls": len(dd),
+               "model": e["model"].iloc[0], "calls": len(dd), "tokens": dd["tokens"].max(),
                "tok_s_mean": tok.mean(), "tok_s_median": tok.median(), "tok_s_min": tok.min(), "tok_s_max": tok.max(),
-               "hz": dd["hz"].mean(), "latency_ms_median": 1e3 * dd["latency_s"].median(),
+               "tok_s_decode_mean": dd["tok_s_decode"][dd["tokens"] > 0].astype(float).mean(),
+               "hz": dd["hz"].mean(), "chunk_hz": dd["chunk_hz"].mean(),
+               "latency_ms_median": 1e3 * dd["latency_s"].median(),
                "iterations": dd["iterations"].mean(), "fixed_tokens": dd["fixed_tokens"].mean(),
                "fixed_by_input": dd["fixed_by_input"].mean() if "fixed_by_input" in dd else math.nan,
                "success": k / n, "success_lo": lo, "success_hi": hi, "episodes": n,
@@ -66,6 +82,8 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
     if base.empty:                      # a run without the default teacher: its first AR row is the reference
         base = t[t["decoder"] == "ar"].head(1)
     t["speedup"] = t["tok_s_mean"] / (base["tok_s_mean"].iloc[0] if len(base) else np.nan)
+    t["speedup_decode"] = t["tok_s_decode_mean"] / (base["tok_s_decode_mean"].iloc[0] if len(base) else np.nan)
+    t["reference"] = t.index.isin(base.index)        # the AR row every speedup divides by
     return t
 
 
@@ -86,14 +104,19 @@ def _fmt(v, spec=".1f"):
 
 def to_markdown(t: pd.DataFrame) -> str:
     has_agree = "agreement_ar" in t
-    head = ["method", "model", "tok/s mean", "min", "max", "speedup", "Hz", "iterations", "fixed", "fixed|in", "success [95% CI]",
-            "subgoals", "episodes"] + (["agreement ar"] if has_agree else [])
+    has_ceiling = "ceiling_share" in t and t["ceiling_share"].notna().any()
+    head = ["method", "model", "tok/s mean", "min", "max", "speedup", "tok/s decode-only", "speedup decode-only",
+            "chunk Hz", "action Hz", "iterations", "fixed", "fixed|in", "success [95% CI]", "subgoals", "episodes"] + \
+        (["% of ceiling"] if has_ceiling else []) + (["agreement ar"] if has_agree else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.itertuples():
         cells = [r.method, r.model, _fmt(r.tok_s_mean), _fmt(r.tok_s_min), _fmt(r.tok_s_max), _fmt(r.speedup, ".2f") + "x",
+                 _fmt(r.tok_s_decode_mean), _fmt(r.speedup_decode, ".2f") + "x", _fmt(r.chunk_hz),
                  _fmt(r.hz), _fmt(r.iterations, ".2f"), _fmt(r.fixed_tokens, ".2f"), _fmt(r.fixed_by_input, ".2f"),
                  f"{100 * r.success:.1f} [{100 * r.success_lo:.1f}, {100 * r.success_hi:.1f}]", _fmt(r.subgoals, ".2f"),
                  str(r.episodes)]
+        if has_ceiling:
+            cells.append(_fmt(100 * r.ceiling_share, ".0f") + ("%" if r.ceiling_share == r.ceiling_share else ""))
         if has_agree:
             cells.append(_fmt(getattr(r, "agreement_ar"), ".3f"))
         lines.append("| " + " | ".join(cells) + " |")
@@ -123,27 +146,8 @@ def plots(out: Path, t: pd.DataFrame, decs: pd.DataFrame) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    files = []
-    jt = t[t["decoder"].isin(["jacobi", "early_exit", "consistency", "ceed"])].copy()
-    if len(jt):
-        jt["x"] = jt["sigma"].fillna(32).astype(float)      # Jacobi to convergence drawn at the right end
-        fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-        for model, g in jt.groupby("model"):
-            g = g.sort_values("x")
-            ax[0].plot(g["x"], g["speedup"], "o-", label=model)
-            ax[1].errorbar(g["x"], 100 * g["success"], yerr=[100 * (g["success"] - g["success_lo"]),
-                                                             100 * (g["success_hi"] - g["success"])],
-                           fmt="o-", capsize=3, label=model)
-        for a_, yl in zip(ax, ("speedup vs AR (tok/s)", "success rate %")):
-            a_.set_xlabel("exit point sigma (32 = no exit: Jacobi to convergence)")
-            a_.set_ylabel(yl)
-            a_.legend()
-            a_.grid(alpha=0.3)
-        ax[0].axhline(1.0, color="grey", lw=0.8)
-        fig.tight_layout()
-        files.append(out / "speedup_success_vs_sigma.png")
-        fig.savefig(files[-1], dpi=110)
-        plt.close(fig)
+    files = [p for p in (sigma_plot(out / "speedup_success_vs_sigma.png", t), frontier_plot(out / "frontier.png", t))
+             if p is not None]
     methods = [m for m in t["method"] if (decs["method"] == m).any() and decs.loc[decs["method"] == m, "tokens"].max() > 0]
     if methods:
         cols = min(4, len(methods))
@@ -171,9 +175,12 @@ def success_ci(r) -> str:
     return f"{100 * r['success']:.1f} [{100 * r['success_lo']:.1f}, {100 * r['success_hi']:.1f}]"
 
 
+EXIT_POINTS = (16, 12, 8, 4, 3, 2, 1)     # the seed's four, then the three that bind on our short chunks
+
+
 def exit_point_markdown(t: pd.DataFrame) -> str | None:
-    """The seed's Table 7 layout: exit point (none = Jacobi to convergence) x {teacher, student}; None unless the
-    run holds every cell."""
+    """The seed's Table 7 layout: exit point (none = Jacobi to convergence, then the sigmas of EXIT_POINTS the run
+    holds) x {teacher, student}; None unless both models hold the same exit points, none included."""
     def cell(model, sigma):
         if sigma is None:
             r = t[(t["model"] == model) & t["decoder"].isin(JACOBI_DECODERS)]
@@ -182,9 +189,11 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
         if r.empty:
             return None
         r = r.iloc[0]
-        return f"{r['tok_s_mean']:.0f} | {r['speedup']:.2f}x | {r['iterations']:.2f} | {success_ci(r)}"
-    lines = ["| exit point | teacher tok/s | speedup | iterations | success [95% CI] | student tok/s | speedup | "
-             "iterations | success [95% CI] |", "|---|---|---|---|---|---|---|---|---|"]
+        share = r.get("ceiling_share", math.nan)
+        return (f"{r['tok_s_mean']:.0f} | {_fmt(r.get('tok_s_decode_mean', math.nan), '.0f')} | {r['speedup']:.2f}x | "
+                f"{_fmt(100 * share, '.0f')}{'%' if share == share else ''} | {r['iterations']:.2f} | {success_ci(r)}")
+    half = "tok/s | decode-only tok/s | speedup | % of ceiling | iterations | success [95% CI]"
+    lines = [f"| exit point | teacher {half} | student {half} |", "|---|" + "---|" * 12]
     # the teacher is the model of the run's AR row (else the one not called student); the student the other one,
     # so a named student (e.g. --methods ... 'ceed(sigma=16)@student_states') gets the table too
     models = list(t["model"].unique())
@@ -194,7 +203,10 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
     if len(teachers) != 1 or len(students) != 1:
         return None
     lines.insert(0, f"teacher = {teachers[0]}, student = {students[0]}\n")
-    for sigma in (None, 16, 12, 8, 4):
+    held = [s for s in EXIT_POINTS if cell(teachers[0], s) is not None or cell(students[0], s) is not None]
+    if not held:
+        return None
+    for sigma in [None, *held]:
         a, b = cell(teachers[0], sigma), cell(students[0], sigma)
         if a is None or b is None:
             return None
@@ -207,18 +219,30 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
     meta = meta or json.loads((out / "meta.json").read_text())
     eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
     t, tt = method_table(eps, decs), task_table(eps)
+    ceil = ceiling_table(eps, decs, t)
+    t = with_shares(t, ceil)
     t.to_csv(out / "summary.csv", index=False)
     tt.to_csv(out / "summary_tasks.csv", index=False)
     c = meta["config"]
-    text = "\n\n".join([
-        f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)"
-        + (f", executing the first {c['execute']} action(s) of each chunk" if c.get("execute") else ""),
-        to_markdown(t), "Success per task, % [95% CI]:", task_markdown(tt), DEFINITIONS, footer(meta["environment"], c.get("threads_per_worker"))])
+    parts = [f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)"
+             + (f", executing the first {c['execute']} action(s) of each chunk" if c.get("execute") else ""),
+             to_markdown(t)]
+    if len(ceil):
+        parts += ["One-pass ceiling per model, measured in this run (medians; see the definitions):",
+                  ceiling_markdown(ceil)]
+        meta["ceiling"] = ceiling_meta(ceil, t)
+        if (out / "meta.json").is_file():
+            (out / "meta.json").write_text(json.dumps(meta, indent=2, default=str))
+    parts += ["Success per task, % [95% CI]:", task_markdown(tt), DEFINITIONS,
+              footer(meta["environment"], c.get("threads_per_worker"))]
+    text = "\n\n".join(parts)
     (out / "summary.md").write_text(text + "\n")
     grid = exit_point_markdown(t)
     if grid is not None:              # teacher and student at every exit point: also the seed's Table 7 layout
+        ceiling = f"One-pass ceiling per model:\n\n{ceiling_markdown(ceil)}\n\n" if len(ceil) else ""
         (out / "table7.md").write_text(f"## {c['suite']}: exit points x consistency training (the seed's Table 7)\n\n"
-                                       f"{grid}\n\n{DEFINITIONS}\n{footer(meta['environment'], c.get('threads_per_worker'))}\n")
+                                       f"{grid}\n\n{ceiling}{DEFINITIONS}\n"
+                                       f"{footer(meta['environment'], c.get('threads_per_worker'))}\n")
     if with_plots:
         plots(out, t, decs)
     return text

@@ -16,7 +16,8 @@ import torch
 @dataclass
 class DecodeResult:
     tokens: torch.Tensor                       # (B, n) int64
-    forward_passes: torch.Tensor               # (B,) forward passes after prefill (confirming pass included)
+    forward_passes: torch.Tensor               # (B,) forward passes after prefill (confirming pass included;
+                                               # one_forward: block passes, its fused prefill + first pass included)
     trajectory: torch.Tensor | None = None     # (B, R+1, n): row 0 the initial guess, row r the state after pass r;
                                                # an element that stopped early repeats its last row
     converged: torch.Tensor | None = None      # (B,) bool, iterative decoders only
@@ -66,10 +67,13 @@ class Decoder:
             out[key] = val
         return out
 
-    def run(self, model, prefix: dict, n: int | None = None, validate: bool = True, **options):
+    def run(self, model, prefix: dict, n: int | None = None, validate: bool = True, previous=None, **options):
         """prefill + decode; returns (DecodeResult, prefill seconds, decode seconds). `validate=False` skips the
-        option checks for callers that resolved the options once (a policy's hot path)."""
+        option checks for callers that resolved the options once (a policy's hot path). `previous`: the tokens the
+        caller decoded at its last call (B, n), for decoders that start from them (init=prev); None at a first call."""
         opts = self.resolve(model, **options) if validate else options
+        if previous is not None:
+            opts = {**opts, "previous": previous}
         n = model.tokens_per_chunk if n is None else n
         t0 = time.perf_counter()
         pre = (self.prefill or _default_prefill)(model, prefix, **opts)

@@ -5,6 +5,9 @@ is rolled back to the prefix each time) and replaces token i+1 by the argmax at 
 prefill logits. Greedy Jacobi fixes at least one more leading token per pass, so in exact arithmetic it converges in
 at most n passes (the last one confirming) to exactly the greedy AR output. Batch elements converge separately: a
 converged element leaves the batch (its cache rows are dropped) and keeps its pass count.
+
+`iterate` is the loop the other iterative decoders share (early exit caps it, relaxed loosens its stop rule, one-forward
+starts it from its fused first pass).
 """
 from __future__ import annotations
 
@@ -12,11 +15,19 @@ import torch
 
 from .base import DecodeResult, Decoder, Option, register
 
-INITS = ("random", "zeros")
+INITS = ("random", "zeros", "prev")
 
 
-def initial_guess(batch: int, n: int, vocab: int, init: str, seed: int) -> torch.Tensor:
-    if init == "random":
+def initial_guess(batch: int, n: int, vocab: int, init: str, seed: int, previous: torch.Tensor | None = None,
+                  step: int | None = None) -> torch.Tensor:
+    """(batch, n) guess. `prev`: the previous chunk's last action step (`step` tokens) repeated over the chunk, the
+    robot going on doing what it last did; on a call with no previous chunk (an episode's first) it is `random`."""
+    if init == "prev" and previous is not None:
+        if previous.shape != (batch, n):
+            raise ValueError(f"previous chunk has shape {tuple(previous.shape)}, expected ({batch}, {n})")
+        step = step if step and n % step == 0 else n
+        return previous[:, -step:].repeat(1, n // step)
+    if init in ("random", "prev"):
         g = torch.Generator().manual_seed(seed)
         return torch.randint(0, vocab, (batch, n), generator=g)
     if init == "zeros":
@@ -24,42 +35,68 @@ def initial_guess(batch: int, n: int, vocab: int, init: str, seed: int) -> torch
     raise ValueError(f"unknown init {init!r}; valid: {', '.join(INITS)}")
 
 
-def jacobi_iterate(model, prefilled, n: int, max_passes: int, init: str = "random", seed: int = 0) -> DecodeResult:
-    logits, cache = prefilled
-    B, start = logits.shape[0], cache.length
-    guess = initial_guess(B, n, model.vocab_size, init, seed).to(logits.device)
+def prefill_guess(model, prefilled, n: int, init: str, seed: int, previous=None) -> torch.Tensor:
+    """The initial guess with token 0 set from the prefill logits (it is final: nothing before it can change)."""
+    logits, _ = prefilled
+    guess = initial_guess(logits.shape[0], n, model.vocab_size, init, seed, previous,
+                          getattr(model, "action_dim", None)).to(logits.device)
     guess[:, 0] = logits.argmax(-1)
+    return guess
+
+
+def iterate(model, cache, start: int, guess: torch.Tensor, max_passes: int, tol: int = 0,
+            done: torch.Tensor | None = None) -> DecodeResult:
+    """Jacobi passes on the cache from `guess` (B, n), whose token 0 is final, until a pass moves no token more
+    than `tol` (0: changes nothing) or `max_passes` ran. Elements in `done` (B,) bool start stopped."""
+    B = guess.shape[0]
+    stopped = torch.zeros(B, dtype=torch.bool) if done is None else done.clone()
     passes = torch.zeros(B, dtype=torch.long)
-    converged = torch.zeros(B, dtype=torch.bool)
-    rows = [guess.clone()]
-    active = torch.arange(B)
-    cur, sub = guess, cache
-    for _ in range(max_passes):
+    rows, active, cur, sub = [guess], None, guess, cache          # active None: every element still iterates
+    if bool(stopped.any()):
+        active = (~stopped).nonzero().squeeze(1)
+        cur, sub = guess[active], model.select(cache, active)
+    state = guess
+    for r in range(1, max_passes + 1):
+        if cur.shape[0] == 0:
+            break
         pred = model.forward(cur[:, :-1], sub, start).argmax(-1)      # (b, n-1): tokens 1..n-1
         new = torch.cat([cur[:, :1], pred], 1)
-        same = (new == cur).all(1)
-        guess[active] = new
-        passes[active] += 1
-        rows.append(guess.clone())
+        same = (new == cur).all(1) if tol == 0 else ((new - cur).abs() <= tol).all(1)
+        if active is None:                                             # the common case: no scatter needed
+            state = new
+            passes += 1
+        else:
+            state = state.clone()
+            state[active] = new
+            passes[active] += 1
+        rows.append(state)
         if bool(same.all()):
-            converged[active] = True
+            stopped[active if active is not None else slice(None)] = True
             break
-        if bool(same.any()):                                            # drop converged elements from the batch
-            converged[active[same]] = True
+        if bool(same.any()):                                           # drop stopped elements from the batch
             keep = (~same).nonzero().squeeze(1)
-            active, sub, new = active[keep], model.select(sub, keep), new[keep]
+            idx = active if active is not None else torch.arange(B)
+            stopped[idx[same]] = True
+            active, sub, new = idx[keep], model.select(sub, keep), new[keep]
         cur = new
-    return DecodeResult(guess, passes, torch.stack(rows, 1), converged)
+    return DecodeResult(state, passes, torch.stack(rows, 1), stopped)
 
 
-def decode_jacobi(model, prefilled, n: int, init: str = "random", seed: int = 0, **_) -> DecodeResult:
+def jacobi_iterate(model, prefilled, n: int, max_passes: int, init: str = "random", seed: int = 0,
+                   previous=None, tol: int = 0) -> DecodeResult:
+    guess = prefill_guess(model, prefilled, n, init, seed, previous)
+    return iterate(model, prefilled[1], prefilled[1].length, guess, max_passes, tol)
+
+
+def decode_jacobi(model, prefilled, n: int, init: str = "random", seed: int = 0, previous=None, **_) -> DecodeResult:
     # n passes suffice in exact arithmetic; one spare pass absorbs a float32 tie flipping once between iterations.
-    return jacobi_iterate(model, prefilled, n, n + 1, init, seed)
+    return jacobi_iterate(model, prefilled, n, n + 1, init, seed, previous)
 
 
 INIT_OPTIONS = {
     "init": Option(str, "random", lambda v, m: v in INITS, "one of " + ", ".join(INITS),
-                   "initial guess: random bins from a seeded generator, or all bin 0"),
+                   "initial guess: random bins from a seeded generator, all bin 0, or the previous chunk's last "
+                   "action step repeated (random at an episode's first call)"),
     "seed": Option(int, 0, lambda v, m: v >= 0, "an integer >= 0", "seed of the random initial guess"),
 }
 

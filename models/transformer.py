@@ -8,11 +8,18 @@ The last prefix position predicts the first action token; action token i predict
 Positions are learned absolute embeddings added at the input, so a token keeps its original position even after
 FastV removes perception tokens from the cache of the deeper layers (each layer's cache records how many prefix
 entries it dropped, `KVCache.offset`, and logical positions are translated to physical cache rows with it).
+
+Two optional capabilities beyond the contract (a decoder or policy uses them when a model has them):
+- `encode_instruction(instruction) -> InstructionKV`: the instruction precedes the observation, so under causal
+  attention its keys and values do not depend on it; a policy computes them once per episode and passes them in the
+  prefix (`prefix["instruction_kv"]`), and every prefill then runs only the observation tokens (exact).
+- `prefill_block(prefix, tokens)`: the prefix and a block of action tokens in one forward call (one-forward decoding).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from typing import Callable
 
 import torch
@@ -94,6 +101,21 @@ class KVCache:
         return self.k[0].shape[0]
 
 
+@dataclass
+class InstructionKV:
+    """Per-layer keys/values of the instruction tokens (B, H, instr_len, Dh) and the tokens they encode."""
+    k: list[torch.Tensor]
+    v: list[torch.Tensor]
+    instruction: torch.Tensor      # (B, instr_len): checked against the prefix's, so a stale cache cannot pass
+
+
+@lru_cache(maxsize=256)
+def block_mask(T: int, p0: int, device: torch.device) -> torch.Tensor:
+    """(T, p0+T) bool: a T-token block on top of p0 cached rows sees all of them and itself causally. Cached: the
+    same few shapes recur at every call, and building the mask is two tensor ops per layer otherwise."""
+    return torch.ones(T, p0 + T, dtype=torch.bool, device=device).tril(diagonal=p0)
+
+
 # The FastV hook of prefill: (K, select) where layers >= K see only the kept tokens and `select` maps the attention
 # of the last prefix token at layer K-1, averaged over heads (B, S), to the sorted positions to keep (B, S').
 Prune = tuple[int, Callable[[torch.Tensor], torch.Tensor]]
@@ -109,8 +131,12 @@ class Block(nn.Module):
         self.dropout = cfg.dropout
 
     def forward(self, x, cache: KVCache | None, layer: int, start: int, want_last_attn: bool = False):
+        # F.* on the modules' own parameters rather than module calls: the same kernels (bit-identical), without
+        # nn.Module.__call__'s bookkeeping, which is a visible share of a 1-token step of a model this small
         B, T, D = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(B, T, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
+        ln1, ln2, ff_in, ff_out = self.ln1, self.ln2, self.ff[0], self.ff[2]
+        h = F.layer_norm(x, ln1.normalized_shape, ln1.weight, ln1.bias, ln1.eps)
+        q, k, v = F.linear(h, self.qkv.weight, self.qkv.bias).view(B, T, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
         if cache is None:                                  # training: one causal pass, no cache
             keys, vals, p0 = k, v, 0
         else:
@@ -123,16 +149,18 @@ class Block(nn.Module):
         elif p0 == 0:
             mask, causal = None, True
         else:                                              # block on top of a cache: all of the cache + causal block
-            mask = torch.ones(T, p0 + T, dtype=torch.bool, device=x.device).tril(diagonal=p0)
-            causal = False
+            mask, causal = block_mask(T, p0, x.device), False
         drop = self.dropout if self.training else 0.0
         y = F.scaled_dot_product_attention(q, keys, vals, attn_mask=mask, is_causal=causal, dropout_p=drop)
         last_attn = None
         if want_last_attn:                                 # FastV's ranking signal; the output above is unchanged
             s = (q[:, :, -1:] @ keys.transpose(-1, -2)) / math.sqrt(q.shape[-1])
             last_attn = s.softmax(-1).mean(1).squeeze(1)   # (B, S)
-        x = x + F.dropout(self.proj(y.transpose(1, 2).reshape(B, T, D)), drop, self.training)
-        x = x + F.dropout(self.ff(self.ln2(x)), drop, self.training)
+        y = F.linear(y.transpose(1, 2).reshape(B, T, D), self.proj.weight, self.proj.bias)
+        x = x + (F.dropout(y, drop, True) if drop else y)
+        h = F.layer_norm(x, ln2.normalized_shape, ln2.weight, ln2.bias, ln2.eps)
+        y = F.linear(F.gelu(F.linear(h, ff_in.weight, ff_in.bias)), ff_out.weight, ff_out.bias)
+        x = x + (F.dropout(y, drop, True) if drop else y)
         return x, last_attn
 
 
@@ -204,25 +232,78 @@ class TokenModel(nn.Module):
     def perception(self) -> slice:
         return self.cfg.perception
 
+    @property
+    def action_dim(self) -> int:
+        """Tokens per action step (optional in the contract: a guess from the previous chunk's last step needs it)."""
+        return self.cfg.action_dim
+
     @torch.no_grad()
     def prefill(self, prefix: dict, prune: Prune | None = None) -> tuple[torch.Tensor, KVCache]:
-        """Encode the prefix into a fresh cache; return (logits at the last prefix position (B, V), cache)."""
-        x = self.embed_prefix(prefix)
-        B, S, _ = x.shape
+        """Encode the prefix into a fresh cache; return (logits at the last prefix position (B, V), cache). With
+        `prefix["instruction_kv"]` (from encode_instruction) only the observation tokens run through the layers."""
+        logits, cache = self._encode(prefix, None, prune)
+        return logits[:, -1], cache
+
+    @torch.no_grad()
+    def prefill_block(self, prefix: dict, tokens: torch.Tensor) -> tuple[torch.Tensor, KVCache]:
+        """The prefix and action tokens (B, T) at positions P..P+T-1 in one forward call -> (logits (B, T+1, V) at
+        positions P-1..P+T-1, the cache of length P+T with prefix_len P): prefill + forward(tokens, cache, P) fused."""
+        return self._encode(prefix, tokens, None)
+
+    @torch.no_grad()
+    def encode_instruction(self, instruction: torch.Tensor) -> InstructionKV:
+        """Keys and values of the instruction (B, instr_len) at every layer, for `prefix["instruction_kv"]`."""
+        instr = torch.as_tensor(instruction)
+        B, L = instr.shape
+        if L != self.cfg.instr_len:
+            raise ValueError(f"instruction has {L} tokens, model expects {self.cfg.instr_len}")
+        if self.cfg.prefix_len == L:
+            raise ValueError("nothing follows the instruction in this model's prefix: there is no prefill to shorten")
+        x = self.instr_emb(instr) + self.pos_emb.weight[:L]
         cache = self.new_cache(B, x.dtype, x.device)
+        for i, blk in enumerate(self.blocks):
+            x, _ = blk(x, cache, i, 0)
+        return InstructionKV([k[:, :, :L].clone() for k in cache.k], [v[:, :, :L].clone() for v in cache.v],
+                             instr.clone())
+
+    def _encode(self, prefix: dict, tokens: torch.Tensor | None, prune: Prune | None):
+        """The prefix (after the cached instruction, if given) and optionally action tokens through the layers."""
+        ikv = prefix.get("instruction_kv")
+        x = self.embed_prefix(prefix, instruction=ikv is None)
+        B, D = x.shape[0], x.shape[-1]
+        L0 = 0 if ikv is None else self.cfg.instr_len       # rows already known: the instruction's
+        S = L0 + x.shape[1]
+        cache = self.new_cache(B, x.dtype, x.device)
+        if ikv is not None:
+            if ikv.k[0].shape[0] != B or not torch.equal(ikv.instruction, prefix["instruction"]):
+                raise ValueError("prefix['instruction_kv'] was encoded from another instruction (or batch) than "
+                                 "prefix['instruction']; encode it again with encode_instruction")
+            for i in range(self.n_layers):
+                cache.k[i][:, :, :L0] = ikv.k[i]
+                cache.v[i][:, :, :L0] = ikv.v[i]
+        T = 0 if tokens is None else tokens.shape[1]
+        if T:
+            if S + T > self.cfg.max_len:
+                raise ValueError(f"positions up to {S + T} exceed the model's max_len {self.cfg.max_len}")
+            x = torch.cat([x, self.action_emb(tokens) + self.pos_emb.weight[S:S + T]], 1)
         k_layer, select = prune if prune is not None else (-1, None)
         if prune is not None and not 1 <= k_layer < self.n_layers:
             raise ValueError(f"prune layer {k_layer} outside 1..{self.n_layers - 1}")
+        if prune is not None and T:
+            raise ValueError("prune is a prefill option; it cannot be combined with an action block")
+        last_attn = None
         for i, blk in enumerate(self.blocks):
             if i == k_layer:
                 keep = select(last_attn)                        # (B, S') sorted original positions
-                x = x.gather(1, keep.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+                if L0 and not torch.equal(keep[:, :L0], torch.arange(L0, device=keep.device).expand(B, -1)):
+                    raise ValueError("pruning may not drop instruction tokens when their keys and values are cached")
+                x = x.gather(1, (keep[:, L0:] - L0).unsqueeze(-1).expand(-1, -1, D))
                 for j in range(i, self.n_layers):
                     cache.offset[j] = S - keep.shape[1]
             want = i == k_layer - 1
-            x, last_attn = blk(x, cache, i, cache.offset[i], want_last_attn=want)  # physical row 0
-        cache.length = cache.prefix_len = S
-        return self.head(self.ln_f(x[:, -1])), cache
+            x, last_attn = blk(x, cache, i, L0 + cache.offset[i], want_last_attn=want)  # physical row L0
+        cache.length, cache.prefix_len = S + T, S
+        return self.head(self.ln_f(x[:, -(T + 1):])), cache
 
     @torch.no_grad()
     def forward(self, tokens: torch.Tensor, state: KVCache, start: int) -> torch.Tensor:
@@ -259,12 +340,13 @@ class TokenModel(nn.Module):
                        [torch.empty(shape, dtype=dtype, device=device) for _ in range(c.n_layers)],
                        [0] * c.n_layers)
 
-    def embed_prefix(self, prefix: dict) -> torch.Tensor:
+    def embed_prefix(self, prefix: dict, instruction: bool = True) -> torch.Tensor:
+        """Input embeddings of the prefix; `instruction=False`: of the positions after the instruction only."""
         c, dt = self.cfg, self.pos_emb.weight.dtype
         instr = prefix["instruction"]
         if instr.shape[1] != c.instr_len:
             raise ValueError(f"instruction has {instr.shape[1]} tokens, model expects {c.instr_len}")
-        parts = [self.instr_emb(instr)]
+        parts = [self.instr_emb(instr)] if instruction else []
         if c.state_dim:
             s = (prefix["state"].to(dt) - self.state_mean) / self.state_std
             if c.state_encoder == "mlp":
@@ -299,7 +381,8 @@ class TokenModel(nn.Module):
                 pr = torch.cat([pr, pa], -1)
             parts.append(self.proprio_in(pr).unsqueeze(1))
         x = torch.cat(parts, 1)
-        return x + self.pos_emb.weight[: x.shape[1]]
+        first = 0 if instruction else c.instr_len
+        return x + self.pos_emb.weight[first:first + x.shape[1]]
 
     def forward_train(self, prefix: dict, actions: torch.Tensor, action_inputs: torch.Tensor | None = None):
         """Teacher-forced logits (B, n, V) for action tokens; position i is predicted from inputs before it.

@@ -71,6 +71,29 @@ def test_cli_two_tasks_two_episodes_with_trace_and_check_ar(tiny_ckpt, tmp_path)
         assert p in paths, (p, paths)
 
 
+def test_every_run_measures_the_ceiling_and_draws_the_frontier(tiny_ckpt, tmp_path):
+    out = tmp_path / "ceiling"
+    methods = [f"ar@{tiny_ckpt}", f"early_exit(sigma=1)@{tiny_ckpt}", f"one_forward@{tiny_ckpt}"]
+    assert bench_run.main(["--suite", "metaworld", "--workers", "1", "--tasks", "reach", "--episodes", "1",
+                           "--out", str(out), "--methods", *methods]) == 0
+    eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+    for col in ("calib_prefill_s", "calib_step_s", "calib_block_s"):
+        assert (eps[col] > 0).all(), col                      # timed in the worker, every episode
+    assert (decs["decode_s"] > 0).all() and (decs["latency_s"] > decs["prefill_s"] + decs["decode_s"]).all()
+    models = json.loads((out / "meta.json").read_text())["ceiling"]["models"]
+    assert list(models) == [str(tiny_ckpt)]                    # one model, one ceiling
+    model = models[str(tiny_ckpt)]
+    assert model["ceiling"] > 1 and model["one_pass_ms"] == pytest.approx(
+        model["prefill_ms"] + model["block_ms"] + model["overhead_ms"])
+    csv = pd.read_csv(out / "summary.csv").set_index("method")
+    assert csv["ceiling_share"].notna().all() and csv.loc["ar@tiny", "ceiling_share"] == pytest.approx(
+        1 / model["ceiling"])
+    assert csv.loc["one_forward@tiny", "iterations"] == 1.0 and csv.loc["one_forward@tiny", "sigma"] == 1
+    text = (out / "summary.md").read_text()
+    assert "One-pass ceiling per model" in text and "tok/s decode-only" in text and "chunk Hz" in text
+    assert (out / "frontier.png").stat().st_size > 0 and (out / "speedup_success_vs_sigma.png").is_file()
+
+
 def test_same_episodes_for_every_method(tiny_ckpt, tmp_path):
     for dec, workers in (("ar", "1"), ("jacobi", "2")):           # also exercises the process pool
         assert bench_run.main(["--suite", "metaworld", "--no-plots", "--decoder", dec, "--model", str(tiny_ckpt),
@@ -205,12 +228,13 @@ def test_student_rows_sit_beside_the_teacher_the_student_came_from(tmp_path, mon
     monkeypatch.setattr(methods, "CHECKPOINTS", tmp_path)
     assert methods.student_teacher("suiteX") == "teacher_state"
     t7 = methods.preset("table7", "suiteX")
-    assert [m.model for m in t7] == ["teacher_state"] * 6 + ["student"] * 5 and t7[0].decoder == "ar"
+    assert [m.model for m in t7] == ["teacher_state"] * 9 + ["student"] * 8 and t7[0].decoder == "ar"
+    assert [m.opts.get("sigma") for m in t7[1:9]] == [None, 16, 12, 8, 4, 3, 2, 1]
     bench_default = methods.preset("bench", "suiteX")        # the camera teacher: no student rows beside it
     assert {m.model for m in bench_default} == {"teacher"}
     bench_state = methods.preset("bench", "suiteX", "teacher_state")
-    assert [m.label for m in bench_state][-5:] == ["consistency@student"] + [
-        f"ceed(sigma={s})@student" for s in (16, 12, 8, 4)]
+    assert [m.label for m in bench_state][-7:] == ["consistency@student"] + [
+        f"ceed(sigma={s})@student" for s in (16, 12, 8, 4, 2, 1)]
 
 
 def test_exit_point_grid_needs_every_cell():

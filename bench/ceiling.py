@@ -1,0 +1,77 @@
+"""The one-pass ceiling, measured in every run, per model (DESIGN.md, metric definitions):
+
+    ceiling = AR's call time / (prefill + one block pass + per-call overhead)
+
+the most a decoder that needs one forward pass after its prefill can gain over AR on this machine and model.
+
+Where the parts come from:
+- prefill, one-token step and block: timed in the worker, by `TokenPolicy.calibrate`, at the start of every episode
+  (after the warm-up, outside the episode's clock) on the episode's first observation, with the method's own model
+  and prefix path (the instruction's cached keys and values included): medians of 5 repeats, stored in the episode
+  rows (`calib_*_s`); the model's figure is the median over its episodes. The block is the n-1 tokens a Jacobi pass
+  feeds (the first token comes from the prefill).
+- per-call overhead: from the decode records, the median over every call of the model of latency - prefill - decode:
+  the work outside the model that every decoder pays (observation encoding, padding, detokenizing). A decoder's own
+  loop work (guesses, argmax, comparisons) is inside its decode time and counts against the decoder, not the ceiling.
+- AR's call time: that of the run's reference AR row (the one every speedup divides by), as tokens / mean tok/s, so
+  that a method's share of the ceiling is its speedup / the ceiling, in the same convention.
+A decoder that fuses its first pass into the prefill (one_forward) needs no pass after it and can exceed the ceiling.
+"""
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+CALIB = ("calib_prefill_s", "calib_step_s", "calib_block_s")
+
+
+def ceiling_table(eps: pd.DataFrame, decs: pd.DataFrame, t: pd.DataFrame) -> pd.DataFrame:
+    """One row per model with calibration data: the parts (ms), one pass (ms), AR measured and modelled (ms), ceiling."""
+    if not all(c in eps for c in CALIB) or "decode_s" not in decs:
+        return pd.DataFrame()
+    ref = t[t["reference"]] if "reference" in t else t.iloc[0:0]
+    ar_call = float(ref["tokens"].iloc[0] / ref["tok_s_mean"].iloc[0]) if len(ref) else math.nan
+    rows = []
+    for model in dict.fromkeys(t["model"]):
+        e = eps[(eps["model"] == model)].dropna(subset=list(CALIB))
+        d = decs[decs["method"].isin(t.loc[t["model"] == model, "method"]) & (decs["tokens"] > 0)]
+        if e.empty or d.empty:
+            continue
+        prefill, step, block = (float(e[c].median()) for c in CALIB)
+        overhead = float((d["latency_s"] - d["prefill_s"] - d["decode_s"]).median())
+        n = int(d["tokens"].max())
+        one_pass = prefill + block + overhead
+        rows.append({"model": model, "n": n, "prefill_ms": 1e3 * prefill, "step_ms": 1e3 * step,
+                     "block_ms": 1e3 * block, "overhead_ms": 1e3 * overhead, "one_pass_ms": 1e3 * one_pass,
+                     "ar_call_ms": 1e3 * ar_call, "ar_modelled_ms": 1e3 * (prefill + (n - 1) * step + overhead),
+                     "ceiling": ar_call / one_pass if ar_call == ar_call else math.nan,
+                     "episodes_timed": len(e)})
+    return pd.DataFrame(rows)
+
+
+def with_shares(t: pd.DataFrame, ceil: pd.DataFrame) -> pd.DataFrame:
+    """Each method row gets its model's ceiling and its speedup as a share of it."""
+    t = t.copy()
+    by_model = dict(zip(ceil["model"], ceil["ceiling"])) if len(ceil) else {}
+    t["ceiling"] = t["model"].map(by_model).astype(float)
+    t["ceiling_share"] = t["speedup"] / t["ceiling"]
+    return t
+
+
+def ceiling_markdown(ceil: pd.DataFrame) -> str:
+    lines = ["| model | prefill ms | 1-token step ms | block ms (n-1 tokens) | per-call overhead ms | one pass ms | "
+             "AR call ms (measured) | AR modelled ms | one-pass ceiling |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in ceil.itertuples():
+        lines.append(f"| {r.model} | {r.prefill_ms:.3f} | {r.step_ms:.3f} | {r.block_ms:.3f} | {r.overhead_ms:.3f} | "
+                     f"{r.one_pass_ms:.3f} | {r.ar_call_ms:.3f} | {r.ar_modelled_ms:.3f} | {r.ceiling:.2f}x |")
+    return "\n".join(lines)
+
+
+def ceiling_meta(ceil: pd.DataFrame, t: pd.DataFrame) -> dict:
+    """For meta.json: the ceiling per model and every method's speedups and share of it."""
+    cols = ["speedup", "speedup_decode", "ceiling", "ceiling_share", "tok_s_mean", "tok_s_decode_mean", "chunk_hz",
+            "hz"]
+    clean = lambda v: None if v is None or (isinstance(v, float) and math.isnan(v)) else v  # noqa: E731 (JSON has no NaN)
+    return {"models": {r["model"]: {k: clean(v) for k, v in r.items() if k != "model"} for r in ceil.to_dict("records")},
+            "methods": {r["method"]: {k: clean(float(r[k])) for k in cols if k in r} for r in t.to_dict("records")}}
