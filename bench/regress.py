@@ -30,12 +30,19 @@ from .methods import checkpoint_path, has_student, student_teacher
 ROOT = Path(__file__).resolve().parent.parent
 REGRESS = ROOT / "results" / "regress"
 BASELINE = REGRESS / "baseline.json"
-# (label, decoder, options, model): the methods every baseline holds
+# (label, decoder, options, model): the methods every baseline holds. Exit points 1 and 2 are where ours bind (our
+# chunks converge in <= 7 passes); init=prev is left out: these prefixes are every 5th call, not consecutive chunks.
 METHODS = [("ar", "ar", {}, "teacher"), ("jacobi", "jacobi", {}, "teacher")] + \
-    [(f"early_exit(sigma={s})", "early_exit", {"sigma": s}, "teacher") for s in (4, 8, 12, 16)] + \
-    [("fastv(k=2,ratio=0.5)", "fastv", {"k": 2, "ratio": 0.5}, "teacher")]
+    [(f"early_exit(sigma={s})", "early_exit", {"sigma": s}, "teacher") for s in (1, 2, 4, 8, 12, 16)] + \
+    [("fastv(k=2,ratio=0.5)", "fastv", {"k": 2, "ratio": 0.5}, "teacher"),
+     ("one_forward(sigma=1)", "one_forward", {"sigma": 1}, "teacher"), ("relaxed(tau=2)", "relaxed", {"tau": 2}, "teacher")]
 STUDENT_METHODS = [("consistency", "jacobi", {}, "student"), ("ceed(sigma=16)", "early_exit", {"sigma": 16}, "student"),
-                   ("ceed(sigma=8)", "early_exit", {"sigma": 8}, "student")]
+                   ("ceed(sigma=8)", "early_exit", {"sigma": 8}, "student"),
+                   ("ceed(sigma=2)", "early_exit", {"sigma": 2}, "student"),
+                   ("ceed(sigma=1)", "early_exit", {"sigma": 1}, "student"),
+                   ("one_forward(sigma=1)@student", "one_forward", {"sigma": 1}, "student"),
+                   ("one_forward(sigma=2)@student", "one_forward", {"sigma": 2}, "student"),
+                   ("relaxed(tau=2)@student", "relaxed", {"tau": 2}, "student")]
 BATCH = 16
 
 
@@ -92,6 +99,15 @@ def _batches(pre: dict[str, np.ndarray], size: int = BATCH):
         yield to_prefix({k: v[s:s + size] for k, v in pre.items()})
 
 
+def with_instruction_kv(model, prefix: dict) -> dict:
+    """The prefix as a policy passes it: with the instruction's keys and values when the model can cache them (a
+    policy computes them once per episode, so they are computed here outside any timing)."""
+    if not hasattr(model, "encode_instruction"):
+        return prefix
+    with torch.inference_mode():
+        return {**prefix, "instruction_kv": model.encode_instruction(prefix["instruction"])}
+
+
 def methods_for(suite: str):
     # the prefixes are the teacher's observations: the student rows need a student distilled from that teacher
     return METHODS + (STUDENT_METHODS if has_student(suite) and student_teacher(suite) == "teacher" else [])
@@ -110,7 +126,8 @@ def deterministic_figures(suite: str) -> dict[str, dict]:
         its, fixed, fixed_in, toks = [], [], [], []
         for b, batch in enumerate(_batches(pre)):
             o = dict(opts, **({"seed": b} if get_decoder(dec).iterative else {}))
-            res, _, _ = get_decoder(dec).run(m, batch, **o)
+            with torch.inference_mode():
+                res, _, _ = get_decoder(dec).run(m, with_instruction_kv(m, batch), **o)
             mt = decode_metrics(res)
             its.append(mt["iterations"])
             fixed.append(mt["fixed_tokens"])
@@ -137,13 +154,15 @@ def wall_speedups(suite: str, repeats: int = 3) -> dict[str, float]:
     singles = list(_batches({k: v[:n_pre] for k, v in pre.items()}, size=1))
     models = {mdl: load_checkpoint(checkpoint_path(suite, mdl), suite=suite)[0]
               for mdl in {m[3] for m in methods_for(suite)}}
+    cached = {mdl: [with_instruction_kv(m, p) for p in singles] for mdl, m in models.items()}
     lat: dict[str, list[float]] = {m[0]: [] for m in methods_for(suite)}
     for r in range(repeats + 1):                       # the first round is the warm-up
-        for i, p in enumerate(singles):
+        for i in range(len(singles)):
             for label, dec, opts, model in methods_for(suite):
                 o = dict(opts, **({"seed": i} if get_decoder(dec).iterative else {}))
                 t = time.perf_counter()
-                get_decoder(dec).run(models[model], p, **o)
+                with torch.inference_mode():           # as TokenPolicy.act runs every decoder
+                    get_decoder(dec).run(models[model], cached[model][i], **o)
                 if r:
                     lat[label].append(time.perf_counter() - t)
     ar = st.median(lat["ar"])
@@ -179,9 +198,12 @@ def check_wall(suites: list[str], tolerance: float) -> int:
     for s in suites:
         now = wall_speedups(s)
         for label, sp in now.items():
+            if label not in base["suites"].get(s, {}):
+                bad.append(f"{s}/{label}: not in the baseline; regenerate it with `python -m bench.regress baseline`")
+                continue
             ref = base["suites"][s][label]["wall_speedup"]
             ok = sp >= ref * (1 - tolerance)
-            print(f"{s:12s} {label:22s} baseline {ref:5.2f}x  now {sp:5.2f}x  {'ok' if ok else 'REGRESSED'}")
+            print(f"{s:12s} {label:30s} baseline {ref:5.2f}x  now {sp:5.2f}x  {'ok' if ok else 'REGRESSED'}")
             if not ok:
                 bad.append(f"{s}/{label}: {sp:.2f}x < {ref:.2f}x - {100 * tolerance:.0f}%")
     if bad:

@@ -2,6 +2,7 @@
 match results/regress/baseline.json, and the orderings the seed claims must hold. (Wall-clock ratios are checked by
 `make bench-regress`, a benchmark, not here.)"""
 import json
+import re
 
 import pytest
 
@@ -41,12 +42,18 @@ def test_orderings_the_seed_claims(figures):
     suite, now, base = figures
     assert now["jacobi"]["agreement_ar"] >= 0.99                    # Jacobi reproduces AR (float32 ties aside)
     for label, f in now.items():
-        if "sigma=" in label:
-            sigma = int(label.split("sigma=")[1].rstrip(")"))
-            assert f["iterations_max"] <= sigma, (label, "early exit ran past sigma")
+        sigma = re.search(r"sigma=(\d+)", label)
+        if sigma:
+            assert f["iterations_max"] <= int(sigma[1]), (label, "early exit ran past sigma")
     assert now["jacobi"]["iterations_mean"] < now["ar"]["iterations_mean"]
+    assert now["early_exit(sigma=1)"]["iterations_max"] == now["one_forward(sigma=1)"]["iterations_max"] == 1
+    # a looser stop rule never needs more passes than Jacobi's, and stops the teacher earlier on these prefixes
+    assert now["relaxed(tau=2)"]["iterations_mean"] < now["jacobi"]["iterations_mean"]
     if "consistency" in now:
         assert now["consistency"]["iterations_mean"] < now["jacobi"]["iterations_mean"]
         assert now["consistency"]["fixed_tokens_mean"] > now["jacobi"]["fixed_tokens_mean"]
-        for label in ("ceed(sigma=16)", "ceed(sigma=8)"):
+        assert now["relaxed(tau=2)@student"]["iterations_mean"] <= now["consistency"]["iterations_mean"]
+        # the consistency student is nearly a one-pass decoder: one pass agrees with AR better than the teacher's
+        assert now["ceed(sigma=1)"]["agreement_ar"] > now["early_exit(sigma=1)"]["agreement_ar"]
+        for label in ("ceed(sigma=16)", "ceed(sigma=8)", "ceed(sigma=2)", "ceed(sigma=1)"):
             assert now[label]["iteration_speedup"] >= base[label]["iteration_speedup"] - TOL
