@@ -30,7 +30,9 @@ class Method:
         if self.policy != "token":
             return self.policy
         name = self.alias or self.decoder
-        opts = ",".join(f"{k}={v}" for k, v in self.options if k not in ("init", "seed") or self.alias is None)
+        # an alias hides its initial guess only at the defaults: ceed(init=prev) is another method than ceed
+        opts = ",".join(f"{k}={v}" for k, v in self.options
+                        if self.alias is None or (k, v) not in (("init", "random"), ("seed", 0)))
         return f"{name}({opts})@{Path(self.model).name if '/' in self.model else self.model}" if opts else \
             f"{name}@{Path(self.model).name if '/' in self.model else self.model}"
 

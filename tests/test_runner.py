@@ -214,6 +214,9 @@ def test_every_table_label_parses_back_to_its_method():
     for m in preset("bench", "metaworld") + preset("table7", "metaworld"):
         again = parse_method("metaworld", m.label)
         assert again.label == m.label and again.decoder == m.decoder and again.opts == m.opts
+    # an alias's initial guess is part of its label unless it is the default one
+    assert parse_method("metaworld", "ceed(sigma=2,init=prev)").label == "ceed(init=prev,sigma=2)@student"
+    assert parse_method("metaworld", "ceed(sigma=2,init=random)").label == "ceed(sigma=2)@student"
     p = parse_method("metaworld", "fastv(k=2,ratio=0.25)@/some/where/ckpt")
     assert p.opts == {"k": 2, "ratio": 0.25} and p.model == "/some/where/ckpt" and p.label == "fastv(k=2,ratio=0.25)@ckpt"
 
