@@ -7,7 +7,7 @@ the most a decoder that needs one forward pass after its prefill can gain over A
 Where the parts come from:
 - prefill, one-token step and block: timed in the worker, by `TokenPolicy.calibrate`, at the start of every episode
   (after the warm-up, outside the episode's clock) on the episode's first observation, with the method's own model
-  and prefix path (the instruction's cached keys and values included): medians of 5 repeats, stored in the episode
+  and prefix path (the instruction's cached keys and values included): medians of 7 repeats, stored in the episode
   rows (`calib_*_s`); the model's figure is the median over its episodes. The block is the n-1 tokens a Jacobi pass
   feeds (the first token comes from the prefill).
 - per-call overhead: from the decode records, the median over every call of the model of latency - prefill - decode:
@@ -16,6 +16,8 @@ Where the parts come from:
 - AR's call time: that of the run's reference AR row (the one every speedup divides by), as tokens / mean tok/s, so
   that a method's share of the ceiling is its speedup / the ceiling, in the same convention.
 A decoder that fuses its first pass into the prefill (one_forward) needs no pass after it and can exceed the ceiling.
+The table also gives AR's time modelled from the calibration (prefill + (n-1) steps + overhead) and the ceiling with
+it: the calibration runs back to back, the calls after environment steps, so on a loaded machine the two can differ.
 """
 from __future__ import annotations
 
@@ -46,6 +48,9 @@ def ceiling_table(eps: pd.DataFrame, decs: pd.DataFrame, t: pd.DataFrame) -> pd.
                      "block_ms": 1e3 * block, "overhead_ms": 1e3 * overhead, "one_pass_ms": 1e3 * one_pass,
                      "ar_call_ms": 1e3 * ar_call, "ar_modelled_ms": 1e3 * (prefill + (n - 1) * step + overhead),
                      "ceiling": ar_call / one_pass if ar_call == ar_call else math.nan,
+                     # the same ratio with AR's time modelled from the same calibration: a cross-check that does
+                     # not depend on when the AR row's calls ran (a loaded machine's speed drifts within a run)
+                     "ceiling_modelled": (prefill + (n - 1) * step + overhead) / one_pass,
                      "episodes_timed": len(e)})
     return pd.DataFrame(rows)
 
@@ -61,10 +66,12 @@ def with_shares(t: pd.DataFrame, ceil: pd.DataFrame) -> pd.DataFrame:
 
 def ceiling_markdown(ceil: pd.DataFrame) -> str:
     lines = ["| model | prefill ms | 1-token step ms | block ms (n-1 tokens) | per-call overhead ms | one pass ms | "
-             "AR call ms (measured) | AR modelled ms | one-pass ceiling |", "|---|---|---|---|---|---|---|---|---|"]
+             "AR call ms (measured) | AR modelled ms | one-pass ceiling | ceiling, AR modelled |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in ceil.itertuples():
         lines.append(f"| {r.model} | {r.prefill_ms:.3f} | {r.step_ms:.3f} | {r.block_ms:.3f} | {r.overhead_ms:.3f} | "
-                     f"{r.one_pass_ms:.3f} | {r.ar_call_ms:.3f} | {r.ar_modelled_ms:.3f} | {r.ceiling:.2f}x |")
+                     f"{r.one_pass_ms:.3f} | {r.ar_call_ms:.3f} | {r.ar_modelled_ms:.3f} | {r.ceiling:.2f}x | "
+                     f"{r.ceiling_modelled:.2f}x |")
     return "\n".join(lines)
 
 

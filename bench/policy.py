@@ -135,7 +135,7 @@ class TokenPolicy:
         self._prev_tokens = res.tokens
         return actions
 
-    def calibrate(self, obs: dict, repeats: int = 5) -> dict[str, float]:
+    def calibrate(self, obs: dict, repeats: int = 7) -> dict[str, float]:
         """The parts of the one-pass ceiling, timed in this worker on this observation's prefix with this model:
         median seconds of a prefill, of a one-token step and of the (n-1)-token block one Jacobi pass feeds on the
         prefill's cache. Outside any act() call; the runner calls it once per episode, before the episode's clock."""

@@ -33,10 +33,10 @@ DEFINITIONS = """Metric definitions:
   speedup decode-only divides by the reference AR row's. one_forward's prefill is its fused first pass.
 - chunk Hz = calls per second (1 / policy latency, mean over calls); action Hz = the Hz above.
 - one-pass ceiling = AR's call time / (prefill + one block pass of n-1 tokens + per-call overhead), per model, measured
-  in this run: prefill and block timed in the worker at each episode's start on its first observation (median of 5),
+  in this run: prefill and block timed in the worker at each episode's start on its first observation (median of 7),
   overhead = median latency - prefill - decode over the model's calls; AR's call time = tokens / the reference AR
-  row's mean tok/s. % of ceiling = speedup / ceiling. one_forward, which fuses its first pass into the prefill, can
-  exceed it.
+  row's mean tok/s ("ceiling, AR modelled": AR's time from the same calibration, prefill + (n-1) steps + overhead).
+  % of ceiling = speedup / ceiling. one_forward, which fuses its first pass into the prefill, can exceed it.
 - one_forward iterations count its fused first pass (sigma = 1: one forward call in all, prefill included)."""
 
 

@@ -30,6 +30,7 @@ def test_ceiling_is_ar_call_over_one_pass_and_shares_follow():
     assert ceil.set_index("model")["one_pass_ms"].to_dict() == pytest.approx({"teacher": one_pass, "student": one_pass})
     assert ceil["ceiling"].tolist() == pytest.approx([10.0 / one_pass] * 2)
     assert ceil["ar_modelled_ms"].iloc[0] == pytest.approx(2.0 + 15 * 0.5 + 0.3)
+    assert ceil["ceiling_modelled"].iloc[0] == pytest.approx((2.0 + 15 * 0.5 + 0.3) / one_pass)
     t = with_shares(t, ceil)
     r = t.set_index("method")
     assert r.loc["ceed(sigma=1)@student", "speedup"] == pytest.approx(10.0 / 3.5)
