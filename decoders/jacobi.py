@@ -47,38 +47,45 @@ def prefill_guess(model, prefilled, n: int, init: str, seed: int, previous=None)
 def iterate(model, cache, start: int, guess: torch.Tensor, max_passes: int, tol: int = 0,
             done: torch.Tensor | None = None) -> DecodeResult:
     """Jacobi passes on the cache from `guess` (B, n), whose token 0 is final, until a pass moves no token more
-    than `tol` (0: changes nothing) or `max_passes` ran. Elements in `done` (B,) bool start stopped."""
+    than `tol` (0: changes nothing) or `max_passes` ran. Elements in `done` (B,) bool start stopped.
+
+    Few tensor ops per pass on purpose (at batch 1 a model this small costs little more than its op count): while
+    every element iterates there is no scatter and no per-element pass count, and one sum says whether all or some
+    elements stopped."""
     B = guess.shape[0]
     stopped = torch.zeros(B, dtype=torch.bool) if done is None else done.clone()
-    passes = torch.zeros(B, dtype=torch.long)
+    passes, ran = None, 0                      # passes: per element, made once some element stops early
     rows, active, cur, sub = [guess], None, guess, cache          # active None: every element still iterates
     if bool(stopped.any()):
-        active = (~stopped).nonzero().squeeze(1)
+        active, passes = (~stopped).nonzero().squeeze(1), torch.zeros(B, dtype=torch.long)
         cur, sub = guess[active], model.select(cache, active)
     state = guess
-    for r in range(1, max_passes + 1):
+    for _ in range(max_passes):
         if cur.shape[0] == 0:
             break
         pred = model.forward(cur[:, :-1], sub, start).argmax(-1)      # (b, n-1): tokens 1..n-1
         new = torch.cat([cur[:, :1], pred], 1)
         same = (new == cur).all(1) if tol == 0 else ((new - cur).abs() <= tol).all(1)
         if active is None:                                             # the common case: no scatter needed
-            state = new
-            passes += 1
+            state, ran = new, ran + 1
         else:
             state = state.clone()
             state[active] = new
             passes[active] += 1
         rows.append(state)
-        if bool(same.all()):
+        k = int(same.sum())
+        if k == len(same):
             stopped[active if active is not None else slice(None)] = True
             break
-        if bool(same.any()):                                           # drop stopped elements from the batch
+        if k:                                                          # drop stopped elements from the batch
+            if active is None:
+                active, passes = torch.arange(B), torch.full((B,), ran, dtype=torch.long)
             keep = (~same).nonzero().squeeze(1)
-            idx = active if active is not None else torch.arange(B)
-            stopped[idx[same]] = True
-            active, sub, new = idx[keep], model.select(sub, keep), new[keep]
+            stopped[active[same]] = True
+            active, sub, new = active[keep], model.select(sub, keep), new[keep]
         cur = new
+    if passes is None:
+        passes = torch.full((B,), ran, dtype=torch.long)
     return DecodeResult(state, passes, torch.stack(rows, 1), stopped)
 
 
