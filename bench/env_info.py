@@ -9,7 +9,7 @@ import subprocess
 
 import torch
 
-PACKAGES = ("torch", "numpy", "robosuite", "metaworld", "mujoco", "gymnasium", "rerun-sdk", "pandas")
+PACKAGES = ("torch", "numpy", "robosuite", "metaworld", "mujoco", "gymnasium", "rerun-sdk", "pandas", "transformers")
 
 
 def cpu_model() -> str:
@@ -42,9 +42,16 @@ def versions() -> dict[str, str]:
     return out
 
 
-def environment(threads: int | None = None) -> dict:
-    """`threads`: the torch threads the timed code ran with, where that is not this process's setting (workers)."""
-    return {"device": f"cpu: {cpu_model()}", "cpu_count": os.cpu_count(),
+def device_name(device: str = "cpu") -> str:
+    if str(device).startswith("cuda"):
+        return f"cuda: {torch.cuda.get_device_name(device)} (host cpu: {cpu_model()})"
+    return f"cpu: {cpu_model()}"
+
+
+def environment(threads: int | None = None, device: str = "cpu") -> dict:
+    """`threads`: the torch threads the timed code ran with, where that is not this process's setting (workers);
+    `device`: where the models ran."""
+    return {"device": device_name(device), "cpu_count": os.cpu_count(),
             "torch_threads": torch.get_num_threads() if threads is None else threads,
             "git_revision": git_revision(), "versions": versions(), "platform": platform.platform(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}

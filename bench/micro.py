@@ -1,4 +1,7 @@
-"""Decoder micro-benchmark: python -m bench.micro [--checkpoint PATH | --size 3m] [--chunk 4 --action-dim 7]
+"""Decoder micro-benchmark: python -m bench.micro [--checkpoint PATH | --size 3m | --hf llama --size 1b] [--chunk 4]
+
+`--hf FAMILY` benchmarks a `transformers` LM of that family with random weights (models/hf.py sizes: tiny, small,
+100m, 1b), `--device cuda --dtype bfloat16` on a GPU (every timing is synchronised).
 
 For one model and a fixed set of prefixes it prints, per decoder, forward passes per chunk, tokens/s (median, min,
 max over calls after explicit warm-up; no call dropped) and speedup vs AR; the cost t_T of a T-token block forward
@@ -18,6 +21,7 @@ import numpy as np
 import torch
 
 from decoders import get_decoder
+from models.device import add_device_args, check_device, sync
 
 from .env_info import environment, footer
 
@@ -34,6 +38,7 @@ class TimedModel:
     def forward(self, tokens, state, start):
         t = time.perf_counter()
         out = self.model.forward(tokens, state, start)
+        sync(tokens.device)
         self.forward_s += time.perf_counter() - t
         self.calls += 1
         return out
@@ -55,13 +60,16 @@ def block_costs(model, prefix, n: int, repeats: int) -> list[float]:
     """Median seconds of a T-token forward on top of the prefix cache, T = 1..n."""
     _, cache = model.prefill(prefix)
     start = cache.length
-    tok = torch.zeros(prefix["instruction"].shape[0], n, dtype=torch.long)
+    dev = prefix["instruction"].device
+    tok = torch.zeros(prefix["instruction"].shape[0], n, dtype=torch.long, device=dev)
     out = []
     for T in range(1, n + 1):
         ts = []
         for _ in range(repeats + 2):
+            sync(dev)
             t = time.perf_counter()
             model.forward(tok[:, :T], cache, start)
+            sync(dev)
             ts.append(time.perf_counter() - t)
         out.append(st.median(ts[2:]))
     return out
@@ -70,12 +78,15 @@ def block_costs(model, prefix, n: int, repeats: int) -> list[float]:
 def ar_step_costs(model, prefix, n: int, repeats: int) -> list[float]:
     """Median seconds of AR step i (a 1-token forward at cache length prefix+i), i = 0..n-2."""
     per = [[] for _ in range(n - 1)]
+    dev = prefix["instruction"].device
     for r in range(repeats + 2):
         _, cache = model.prefill(prefix)
-        start, tok = cache.length, torch.zeros(prefix["instruction"].shape[0], 1, dtype=torch.long)
+        start, tok = cache.length, torch.zeros(prefix["instruction"].shape[0], 1, dtype=torch.long, device=dev)
         for i in range(n - 1):
+            sync(dev)
             t = time.perf_counter()
             model.forward(tok, cache, start + i)
+            sync(dev)
             if r >= 2:
                 per[i].append(time.perf_counter() - t)
     return [st.median(p) for p in per]
@@ -143,6 +154,12 @@ def format_report(rows, blocks, steps, n, info) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", help="a checkpoint folder; default: random weights of --size")
+    ap.add_argument("--hf", metavar="FAMILY", help="a `transformers` LM of this family (llama, qwen2, gpt2) with "
+                                                    "random weights of --size (tiny, small, 100m, 1b)")
+    ap.add_argument("--attn", default="sdpa", help="--hf attention: sdpa | eager (eager: FastV can run)")
+    ap.add_argument("--perception-tokens", type=int, default=8,
+                    help="--hf: perception tokens in the prefix (OpenVLA's shape: 256 image patches)")
+    ap.add_argument("--block-repeats", type=int, default=30, help="timed repeats of each block / AR-step cost")
     ap.add_argument("--size", default="3m")
     ap.add_argument("--weight-std", type=float, default=0.02)
     ap.add_argument("--chunk", type=int, default=4)
@@ -152,29 +169,35 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--methods", default="ar,jacobi,jacobi:init=zeros,early_exit:sigma=16,early_exit:sigma=8,"
-                                         "early_exit:sigma=4,fastv:k=2,ratio=0.5")
+    ap.add_argument("--methods", help="comma-separated methods (default: ar, jacobi, jacobi:init=zeros, "
+                                      "early_exit:sigma=16/8/4, fastv:k=2,ratio=0.5; no fastv on --hf without eager)")
     ap.add_argument("--out", help="write the report (Markdown) and the figures (JSON) here")
+    add_device_args(ap)
     a = ap.parse_args(argv)
+    try:
+        device, dtype = check_device(a.device, a.dtype)
+        model = _model(a).to(device, dtype).eval()
+        methods = [parse_method(s) for s in _split_methods(a.methods or _default_methods(model))]
+        for _, name, opts in methods:                  # bad names and options fail here, before any timing
+            get_decoder(name).resolve(model, **opts)
+            if name == "fastv" and getattr(model, "is_hf", False):
+                model._check_fastv(opts.get("k", 2))
+    except (KeyError, ValueError) as e:
+        raise SystemExit(f"error: {e.args[0] if e.args else e}") from None
     torch.set_num_threads(a.threads)
-    if a.checkpoint:
-        from models.checkpoint import load_checkpoint
-        from models.synthetic import random_prefix
-        model = load_checkpoint(a.checkpoint)[0]
-    else:
-        from models.synthetic import random_model, random_prefix
-        model = random_model(a.size, a.weight_std, chunk=a.chunk, action_dim=a.action_dim)
-    methods = [parse_method(s) for s in _split_methods(a.methods)]
-    prefixes = [random_prefix(model.cfg, a.batch, seed=i) for i in range(a.prefixes)]
+    from models.synthetic import random_prefix
+    prefixes = [{k: v.to(device) for k, v in random_prefix(model.cfg, a.batch, seed=i).items()}
+                for i in range(a.prefixes)]
     n = model.tokens_per_chunk
-    info = environment()
-    print(f"model: {a.checkpoint or a.size} ({model.n_params() / 1e6:.2f} M parameters), n = {n}, batch {a.batch}, "
-          f"{a.prefixes} prefixes x {a.repeats} repeats, warm-up {a.warmup}; {info['device']}, "
-          f"torch threads {torch.get_num_threads()}")
+    info = environment(device=a.device)
+    label = a.checkpoint or (f"hf {a.hf} {a.size} ({a.attn})" if a.hf else a.size)
+    print(f"model: {label} ({model.n_params() / 1e6:.2f} M parameters), n = {n}, batch {a.batch}, prefix "
+          f"{model.cfg.prefix_len} tokens, {a.prefixes} prefixes x {a.repeats} repeats, warm-up {a.warmup}; "
+          f"{info['device']}, {a.dtype}, torch threads {torch.get_num_threads()}")
     timed = TimedModel(model)
     rows = run_methods(timed, prefixes, methods, a.warmup, a.repeats)
-    blocks = block_costs(model, prefixes[0], n, repeats=30)
-    steps = ar_step_costs(model, prefixes[0], n, repeats=30)
+    blocks = block_costs(model, prefixes[0], n, repeats=a.block_repeats)
+    steps = ar_step_costs(model, prefixes[0], n, repeats=a.block_repeats)
     report = format_report(rows, blocks, steps, n, info)
     print(report)
     if a.out:
@@ -184,6 +207,24 @@ def main(argv=None):
         (out / "micro.json").write_text(json.dumps({"config": vars(a), "n": n, "params": model.n_params(),
                                                     "methods": rows, "block_costs_s": blocks,
                                                     "ar_step_costs_s": steps, "environment": info}, indent=2))
+
+
+def _model(a):
+    if a.checkpoint:
+        from models.checkpoint import load_checkpoint
+        return load_checkpoint(a.checkpoint, attn=a.attn if a.attn != "sdpa" else None)[0]
+    if a.hf:
+        from models.hf import random_hf_model
+        return random_hf_model(a.hf, a.size, attn=a.attn, weight_std=None, chunk=a.chunk, action_dim=a.action_dim,
+                               state_tokens=a.perception_tokens)
+    from models.synthetic import random_model
+    return random_model(a.size, a.weight_std, chunk=a.chunk, action_dim=a.action_dim)
+
+
+def _default_methods(model) -> str:
+    ms = "ar,jacobi,jacobi:init=zeros,early_exit:sigma=16,early_exit:sigma=8,early_exit:sigma=4"
+    hf_sdpa = getattr(model, "is_hf", False) and model.lm.config._attn_implementation != "eager"
+    return ms if hf_sdpa else ms + ",fastv:k=2,ratio=0.5"       # FastV needs eager attention on an HF model
 
 
 def _split_methods(s: str) -> list[str]:

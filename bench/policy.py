@@ -15,6 +15,7 @@ import torch
 from bench.metrics import action_l1, agreement, decode_metrics
 from decoders import get_decoder
 from models.data import pad_features, to_prefix, tokens_to_actions
+from models.device import model_device, sync
 
 
 class Policy(Protocol):
@@ -50,6 +51,7 @@ class TokenPolicy:
         self.needs_image = bool(model.cfg.image_size)
         self.keys = [k for k, on in (("state", model.cfg.state_dim), ("objects", model.cfg.object_slots),
                                      ("proprio", model.cfg.proprio_dim), ("image", model.cfg.image_size)) if on]
+        self.device = model_device(model)
         self.last, self._instr, self._salt, self._calls = None, None, 0, 0
         self._prev = np.zeros(model.cfg.action_dim, dtype=np.float32)   # the action executed before this call
 
@@ -72,29 +74,39 @@ class TokenPolicy:
         if self.model.cfg.prev_action:
             # the runner executes every action act() returns, so the previous action is the last one returned
             batch["prev_action"] = self._prev[None]
-        prefix = to_prefix(batch)
+        prefix = to_prefix(batch, self.device)
         opts = dict(self.options)
         if "seed" in opts:
             opts["seed"] = (self._salt + self._calls) % 2**31
         res, prefill_s, decode_s = self.decoder.run(self.model, prefix, validate=False, **opts)
-        actions = tokens_to_actions(self.action_tok, res.tokens, self.model.cfg.action_dim)[0]
+        bins, non_action = self._bins(res.tokens)
+        actions = tokens_to_actions(self.action_tok, bins, self.model.cfg.action_dim)[0]
         if self.execute is not None:
             actions = actions[:self.execute]
+        sync(self.device)
         latency = time.perf_counter() - t0
         m = {k: int(v[0]) for k, v in decode_metrics(res).items()}
         self.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s,
                      "tokens": int(res.tokens.shape[1]), "actions": int(actions.shape[0]), **m,
                      "converged": None if res.converged is None else bool(res.converged[0]),
-                     "token_ids": res.tokens[0].numpy(),
-                     "trajectory": None if res.trajectory is None else res.trajectory[0].numpy()}
+                     "non_action": non_action,
+                     "token_ids": res.tokens[0].cpu().numpy(),
+                     "trajectory": None if res.trajectory is None else res.trajectory[0].cpu().numpy()}
         if self.check_ar:
             ar, _, _ = get_decoder("ar").run(self.model, prefix)
-            ar_actions = tokens_to_actions(self.action_tok, ar.tokens, self.model.cfg.action_dim)[:, :len(actions)]
+            ar_bins, _ = self._bins(ar.tokens)
+            ar_actions = tokens_to_actions(self.action_tok, ar_bins, self.model.cfg.action_dim)[:, :len(actions)]
             self.last["agreement_ar"] = float(agreement(res.tokens, ar.tokens)[0])
             self.last["action_l1_ar"] = float(action_l1(actions[None], ar_actions)[0])
         self._calls += 1
         self._prev = np.asarray(actions[-1], dtype=np.float32).copy()
         return actions
+
+    def _bins(self, tokens: torch.Tensor):
+        """-> (action bins, non-action ids among the tokens): an HF model decoding over its whole vocabulary
+        (models/hf.py, action space "vocab") maps ids to bins as OpenVLA does; a model of bins has none."""
+        to_bins = getattr(self.model, "to_bins", None)
+        return to_bins(tokens) if to_bins is not None else (tokens, None)
 
 
 class ExpertPolicy:

@@ -8,7 +8,7 @@ import traceback
 import numpy as np
 
 DECODE_FIELDS = ("latency_s", "prefill_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
-                 "agreement_ar", "action_l1_ar")
+                 "agreement_ar", "action_l1_ar", "non_action")
 
 
 def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None = None,

@@ -34,15 +34,21 @@ def _init_worker(cfg: dict) -> None:
     _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, warm=set())
 
 
-def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None):
+def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None, device: str = "cpu",
+                 dtype: str = "float32", action_space: str = "bins"):
     from .policy import ExpertPolicy, RandomPolicy, TokenPolicy
     if method.policy == "expert":
         return ExpertPolicy()
     if method.policy == "random":
         return RandomPolicy(suite.action_dim, chunk=4, seed=seed)
     from models.checkpoint import load_checkpoint
+    from models.device import DTYPES
+    # FastV reads attention probabilities: a `transformers` model is loaded with eager attention for it
     model, atok, itok, _ = load_checkpoint(checkpoint_path(suite.name, method.model), suite=suite.name,
-                                           action_dim=suite.action_dim)
+                                           action_dim=suite.action_dim, device=device, dtype=DTYPES[dtype],
+                                           attn="eager" if method.decoder == "fastv" else None)
+    if getattr(model, "is_hf", False):
+        model.action_space = action_space
     return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
                        name=method.label, execute=execute)
 
@@ -56,7 +62,8 @@ def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
     if task_name not in _W["envs"]:
         _W["envs"][task_name] = task.make_env()
     if mi not in _W["policies"]:
-        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"], cfg.get("execute"))
+        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"], cfg.get("execute"),
+                                          cfg["device"], cfg["dtype"], cfg["action_space"])
     policy, env = _W["policies"][mi], _W["envs"][task_name]
     seed = suite.seed(task_name, "eval", episode)
     trace = None
@@ -132,6 +139,11 @@ def parse_args(argv):
     ap.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
     ap.add_argument("--list", action="store_true", help="list suites, tasks, decoders and their options")
     ap.add_argument("--no-plots", action="store_true")
+    from models.device import add_device_args
+    add_device_args(ap, "every token model")
+    ap.add_argument("--action-space", default="bins",
+                    help="`transformers` models only: bins (logits restricted to the 256 action ids) | vocab (argmax "
+                         "over the whole vocabulary as OpenVLA; non-action ids are counted per decode)")
     return ap.parse_args(argv)
 
 
@@ -170,6 +182,7 @@ def main(argv=None) -> int:
         methods = resolve_methods(a)
         if a.execute is not None:
             check_execute(a.suite, methods, a.execute)
+        check_model_options(a, methods)
     except (KeyError, ValueError, FileNotFoundError) as e:
         print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
         return 2
@@ -182,7 +195,8 @@ def main(argv=None) -> int:
     workers = a.workers or os.cpu_count() or 1
     config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
               "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
-              "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
+              "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "device": a.device,
+              "dtype": a.dtype, "action_space": a.action_space, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
     meta_path = out / "meta.json"
     if a.resume and meta_path.exists():
         old = json.loads(meta_path.read_text())["config"]
@@ -196,7 +210,7 @@ def main(argv=None) -> int:
     # paired comparison), not the first tasks only
     jobs = [(mi, t, e) for e in range(a.first_episode, a.first_episode + a.episodes) for t in tasks
             for mi, m in enumerate(methods) if (m.label, t, e) not in done]
-    meta = {"config": config, "environment": environment(threads=a.threads),
+    meta = {"config": config, "environment": environment(threads=a.threads, device=a.device),
             "seeds": {t: [suite.seed(t, "eval", e) for e in range(a.first_episode, a.first_episode + a.episodes)]
                       for t in tasks},
             "models": {m.label: _model_record(a.suite, m) for m in methods}, "status": "running"}
@@ -252,6 +266,22 @@ def check_execute(suite: str, methods, k: int) -> None:
     for m in methods:
         if m.policy == "token":
             check(k, json.loads((checkpoint_path(suite, m.model) / "config.json").read_text())["model"]["chunk"], m.label)
+
+
+def check_model_options(a, methods) -> None:
+    """--device / --dtype / --action-space, before any episode: a valid value, CUDA present when asked for, and the
+    whole-vocabulary action space only on `transformers` checkpoints (ours have 256 action tokens, nothing else)."""
+    from models.device import check_device
+    from models.hf import ACTION_SPACES, HF_FORMAT
+    check_device(a.device, a.dtype)
+    if a.action_space not in ACTION_SPACES:
+        raise ValueError(f"--action-space {a.action_space!r} is unknown; valid: {', '.join(ACTION_SPACES)}")
+    if a.action_space == "vocab":
+        for m in methods:
+            if m.policy == "token" and json.loads((checkpoint_path(a.suite, m.model) / "config.json").read_text()
+                                                  ).get("format") != HF_FORMAT:
+                raise ValueError(f"--action-space vocab: method {m.label} is not a `transformers` checkpoint; "
+                                 "valid: --action-space bins, or only models trained with --arch")
 
 
 def _model_record(suite: str, m) -> dict:

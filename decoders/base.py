@@ -73,9 +73,17 @@ class Decoder:
         n = model.tokens_per_chunk if n is None else n
         t0 = time.perf_counter()
         pre = (self.prefill or _default_prefill)(model, prefix, **opts)
+        _sync(pre[0])
         t1 = time.perf_counter()
         res = self.decode(model, pre, n, **opts)
+        _sync(res.tokens)
         return res, t1 - t0, time.perf_counter() - t1
+
+
+def _sync(t: torch.Tensor) -> None:
+    """CUDA kernels run asynchronously: wait for them so that the prefill / decode split measures work, not launches."""
+    if t.is_cuda:
+        torch.cuda.synchronize(t.device)
 
 
 def _default_prefill(model, prefix, **_):

@@ -24,9 +24,12 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(path: str | Path, model: TokenModel, action_tok: ActionTokenizer,
                     instr_tok: InstructionTokenizer, record: dict | None = None) -> Path:
+    if getattr(model, "is_hf", False):         # a `transformers` LM: its own save_pretrained folder (models/hf.py)
+        from .hf import save_hf_checkpoint
+        return save_hf_checkpoint(path, model, action_tok, instr_tok, record)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().to(torch.float32).contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(path / "model.safetensors"))
     cfg = {"format": FORMAT, "model": model.cfg.to_dict(), "action_tokenizer": action_tok.state_dict(),
            "instruction_tokenizer": instr_tok.state_dict(), "record": record or {}}
@@ -35,19 +38,26 @@ def save_checkpoint(path: str | Path, model: TokenModel, action_tok: ActionToken
 
 
 def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int | None = None,
-                    dtype=torch.float32):
-    """-> (model in eval mode, ActionTokenizer, InstructionTokenizer, config dict)."""
+                    dtype=torch.float32, device="cpu", attn: str | None = None):
+    """-> (model in eval mode, ActionTokenizer, InstructionTokenizer, config dict). Our format or an HF one
+    (models/hf.py: `attn` chooses its attention, e.g. eager for FastV)."""
+    from .hf import HF_FORMAT
     path = Path(path)
     cfg_file, w_file = path / "config.json", path / "model.safetensors"
-    for f in (cfg_file, w_file):
+    hf = False
+    try:
+        hf = cfg_file.is_file() and json.loads(cfg_file.read_text()).get("format") == HF_FORMAT
+    except (json.JSONDecodeError, AttributeError):
+        pass                                   # reported below, with the file's name
+    for f in (cfg_file,) if hf else (cfg_file, w_file):
         if not f.is_file():
             raise CheckpointError(f"checkpoint file missing: {f} (a checkpoint folder holds config.json and "
                                   "model.safetensors; train one with `python -m models.train`)")
     try:
         cfg = json.loads(cfg_file.read_text())
-        if cfg.get("format") != FORMAT:
-            raise CheckpointError(f"{cfg_file}: format {cfg.get('format')!r}, expected {FORMAT!r}")
-        mcfg = ModelConfig(**cfg["model"])
+        if cfg.get("format") not in (FORMAT, HF_FORMAT):
+            raise CheckpointError(f"{cfg_file}: format {cfg.get('format')!r}, expected {FORMAT!r} or {HF_FORMAT!r}")
+        mcfg = _model_config(cfg)
         atok = ActionTokenizer.from_state_dict(cfg["action_tokenizer"])
         itok = InstructionTokenizer(**cfg["instruction_tokenizer"])
     except (json.JSONDecodeError, KeyError, TypeError) as e:
@@ -58,6 +68,13 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
         raise CheckpointError(f"{path}: checkpoint has action_dim {mcfg.action_dim}, the suite needs {action_dim}")
     if atok.action_dim != mcfg.action_dim:
         raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}")
+    if hf:
+        from .hf import load_hf_model
+        try:
+            model = load_hf_model(path, cfg["model"], attn=attn)
+        except (OSError, ValueError) as e:
+            raise CheckpointError(f"{path}: cannot load the HF checkpoint ({type(e).__name__}: {e})") from e
+        return model.to(device, dtype).eval(), atok, itok, cfg
     try:
         weights = load_file(str(w_file))
     except Exception as e:  # noqa: BLE001  safetensors raises several error types for damaged files
@@ -67,4 +84,9 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
         model.load_state_dict(weights, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"{w_file}: weights do not match config.json: {str(e).splitlines()[0]} ...") from e
-    return model.to(dtype).eval(), atok, itok, cfg
+    return model.to(device, dtype).eval(), atok, itok, cfg
+
+
+def _model_config(cfg: dict):
+    from .hf import HF_FORMAT, HFConfig
+    return (HFConfig if cfg["format"] == HF_FORMAT else ModelConfig)(**cfg["model"])

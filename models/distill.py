@@ -22,11 +22,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import action_tokens, build_samples, to_prefix, tokens_to_actions
+from .device import add_device_args, check_device, model_device
 from .train import evaluate, git_rev, load_train_state, save_train_state, split_demos
 
 LABELS = ("mixed", "teacher", "gt")
@@ -36,8 +38,20 @@ class TrajectoryFileError(ValueError):
     pass
 
 
-def _prefix_batch(data: dict, idx) -> dict:
-    return to_prefix({k: data[k][idx] for k in data if k not in ("task", "demo", "actions")})
+def _prefix_batch(data: dict, idx, device="cpu") -> dict:
+    return to_prefix({k: data[k][idx] for k in data if k not in ("task", "demo", "actions")}, device)
+
+
+def no_dropout(model: nn.Module) -> None:
+    """Every dropout of any token model off (ours: Block.dropout; transformers: nn.Dropout modules and the
+    attention modules' attention_dropout), so L_C's stop-gradient target and its prediction see one network."""
+    for m in model.modules():
+        if isinstance(m, nn.Dropout):
+            m.p = 0.0
+        for attr in ("dropout", "attention_dropout"):
+            v = getattr(m, attr, None)
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                setattr(m, attr, 0.0)
 
 
 def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx: np.ndarray, path: Path,
@@ -60,14 +74,14 @@ def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx
         bar = tqdm(total=len(idx), initial=done, desc="jacobi trajectories", mininterval=2)
         for s in range(done, len(idx), batch):
             b = idx[s:s + batch]
-            pre = _prefix_batch(data, b)
+            pre = _prefix_batch(data, b, model_device(teacher))
             res = decode_jacobi(teacher, teacher.prefill(pre), n, init="random", seed=seed + s)
-            traj = res.trajectory.numpy()
+            traj = res.trajectory.cpu().numpy()
             traj = np.concatenate([traj, np.repeat(traj[:, -1:], R - traj.shape[1], 1)], 1)
             teacher_act = tokens_to_actions(atok, res.tokens, teacher.cfg.action_dim)
             l1 = np.abs(teacher_act - data["actions"][b]).reshape(len(b), -1).mean(1)
             rows = {"sample": b, "passes": res.forward_passes.numpy(), "trajectory": traj,
-                    "fixed_point": res.tokens.numpy(), "gt": gt_tokens[b].numpy(), "teacher_l1": l1}
+                    "fixed_point": res.tokens.cpu().numpy(), "gt": gt_tokens[b].numpy(), "teacher_l1": l1}
             for k, v in rows.items():
                 ds = f[k]
                 ds.resize(ds.shape[0] + len(b), 0)
@@ -143,7 +157,7 @@ def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, see
     model.eval()
     passes = []
     for s in range(0, len(idx), batch):
-        pre = _prefix_batch(data, idx[s:s + batch])
+        pre = _prefix_batch(data, idx[s:s + batch], model_device(model))
         passes.append(decode_jacobi(model, model.prefill(pre), model.tokens_per_chunk, seed=seed + s)
                       .forward_passes.float())
     return float(torch.cat(passes).mean())
@@ -167,17 +181,18 @@ def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
-                  resume: bool = False, target: str = "student", init_path: Path | None = None) -> dict:
+                  resume: bool = False, target: str = "student", init_path: Path | None = None,
+                  device="cpu", amp_dtype=torch.float32) -> dict:
     """Stage 2. With `state_path` and `save_every`, every `save_every` steps the training state is written, and
     `resume` continues from it bit for bit (the settings must match). `init_path` (not the seed's) starts the
     student from an earlier student of the same teacher instead of the teacher itself: more consistency steps
     without repeating the first ones; the trajectories, labels and the reference passes stay the teacher's."""
     if target not in TARGETS:
         raise ValueError(f"unknown consistency target {target!r}; valid: {', '.join(TARGETS)}")
-    teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path)
+    teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path, device=device)
     teacher_passes = mean_jacobi_passes(teacher_model.eval(), data, val_idx)
     teacher = teacher_model if target == "teacher" else None
-    student, init_tok, _, icfg = load_checkpoint(init_path or teacher_path)    # a fresh copy of its weights
+    student, init_tok, _, icfg = load_checkpoint(init_path or teacher_path, device=device)  # a fresh copy
     init_chain = None
     if init_path is not None:
         require_same_shape(f"--init {init_path}", student, init_tok, teacher_model, atok, teacher_path)
@@ -192,8 +207,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     lab = torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"], delta_max, labels)).long()
     y_star, traj_t = torch.as_tensor(traj["fixed_point"]).long(), torch.as_tensor(traj["trajectory"]).long()
     passes = torch.as_tensor(traj["passes"]).long()
-    for blk in student.blocks:     # no dropout: L_C's stop-gradient target and its prediction see the same network
-        blk.dropout = 0.0
+    no_dropout(student)
     student.train()
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
     # a valid warm-up share for any step count: OneCycleLR divides by warm * steps - 1, zero at 0.5 of 2 steps
@@ -206,6 +220,8 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         hyper["target"] = target
     if init_path is not None:
         hyper["init"] = str(init_path)
+    if amp_dtype != torch.float32:                # mixed precision changes the result: part of the settings
+        hyper["dtype"] = str(amp_dtype).removeprefix("torch.")
     t0, history, start = time.time(), [], 0
     if resume:
         start, history, elapsed = load_train_state(state_path, student, opt, sched, g, hyper, seed)
@@ -214,13 +230,14 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     bar = tqdm(range(start, steps), desc="distill", mininterval=2, initial=start, total=steps)
     for step in bar:
         b = torch.randint(len(lab), (batch,), generator=g)
-        pre = _prefix_batch(data, traj["sample"][b.numpy()])
-        loss_ar = ar_loss(student, pre, lab[b])
-        loss_c = torch.zeros(())
-        if consistency:
-            j = (torch.rand(batch, generator=g) * (passes[b] + 1).float()).long()     # a random row 0..passes
-            loss_c = consistency_loss(student, pre, traj_t[b, j], y_star[b], teacher)
-        loss = loss_c + w * loss_ar
+        pre = _prefix_batch(data, traj["sample"][b.numpy()], device)
+        with torch.autocast(torch.device(device).type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
+            loss_ar = ar_loss(student, pre, lab[b].to(device))
+            loss_c = torch.zeros((), device=device)
+            if consistency:
+                j = (torch.rand(batch, generator=g) * (passes[b] + 1).float()).long()     # a random row 0..passes
+                loss_c = consistency_loss(student, pre, traj_t[b, j].to(device), y_star[b].to(device), teacher)
+        loss = loss_c.float() + w * loss_ar.float()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
@@ -284,13 +301,18 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--save-every", type=int, default=250, help="stage 2: write the training state every N steps")
     ap.add_argument("--resume", action="store_true", help="stage 2: continue an interrupted training")
+    add_device_args(ap, "the teacher's decoding and the student's training")
     a = ap.parse_args(argv)
+    try:
+        device, amp_dtype = check_device(a.device, a.dtype)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     if a.threads:
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     from suites.collect import load_demos
     teacher_path = teacher_folder(a.suite, a.teacher or "teacher")
-    teacher, atok, itok, tcfg = load_checkpoint(teacher_path, suite=a.suite)
+    teacher, atok, itok, tcfg = load_checkpoint(teacher_path, suite=a.suite, device=device)
     demos = load_demos(a.data or f"data/{a.suite}_demos.hdf5")   # one file or comma-separated files
     obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])
     data = build_samples(demos, teacher.cfg.chunk, itok, obs_keys)
@@ -304,7 +326,7 @@ def main(argv=None):
     if a.stage in ("all", "trajectories"):
         collect_trajectories(teacher, atok, data, gt, train_idx, traj_path, seed=a.seed)
         if states_path is not None:
-            smodel, stok, _, _ = load_checkpoint(states_model_path)
+            smodel, stok, _, _ = load_checkpoint(states_model_path, device=device)
             try:
                 require_same_shape(f"--student-states {states_model_path}", smodel, stok, teacher, atok, teacher_path)
             except ValueError as e:
@@ -324,7 +346,8 @@ def main(argv=None):
                             a.delta_quantile, a.seed, extra,
                             state_path=Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt"),
                             save_every=a.save_every, resume=a.resume, target=a.target,
-                            init_path=teacher_folder(a.suite, a.init) if a.init else None)
+                            init_path=teacher_folder(a.suite, a.init) if a.init else None,
+                            device=device, amp_dtype=amp_dtype)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
 
 

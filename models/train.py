@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from .checkpoint import save_checkpoint
 from .data import action_tokens, build_samples, to_prefix
+from .device import add_device_args, check_device
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 from .transformer import ModelConfig, TokenModel
 
@@ -52,9 +53,16 @@ def git_rev() -> str:
         return "unknown"
 
 
+ARCHS = ("ours", "llama", "qwen2", "gpt2")   # ours: models/transformer.py; the others: models/hf.py
+HF_OBS = ("state", "proprio")               # the perception the HF wrapper's projector takes
+
+
 def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
-               state_encoder="chunk"):
+               state_encoder="chunk", arch: str = "ours"):
     a = samples["actions"]
+    if arch != "ours":
+        return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
+                                         dropout, arch), samples, obs_keys)
     cfg = ModelConfig(action_dim=a.shape[-1], chunk=chunk, d_model=d_model, n_layers=n_layers, n_heads=n_heads,
                       instr_len=instr_len, dropout=dropout, suite=suite.name, state_encoder=state_encoder,
                       state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
@@ -63,7 +71,26 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       object_slots=samples["objects"].shape[1] if "objects" in obs_keys else 0,
                       object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0)
-    model = TokenModel(cfg)
+    return _normalised(TokenModel(cfg), samples, obs_keys)
+
+
+def make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout, arch):
+    """A `transformers` LM of family `arch` from scratch, our teacher's size: the same width, depth and heads, and
+    a SwiGLU width of 2 d (3 matrices of d x 2d: the parameters of our 2 of d x 3d)."""
+    from .hf import HFConfig, HFTokenModel
+    bad = sorted(set(obs_keys) - set(HF_OBS))
+    if bad:
+        raise ValueError(f"--arch {arch} takes {' and '.join(HF_OBS)} perception, not {', '.join(bad)}; "
+                         f"valid: --obs state,proprio (or a subset)")
+    cfg = HFConfig(family=arch, action_dim=samples["actions"].shape[-1], chunk=chunk, instr_len=instr_len,
+                   state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
+                   proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
+                   d_model=d_model, n_layers=n_layers, n_heads=n_heads, ff_dim=2 * d_model, dropout=dropout,
+                   suite=suite.name)
+    return HFTokenModel(cfg, seed=None)          # initialised from the generator main() seeded with --seed
+
+
+def _normalised(model, samples, obs_keys):
     with torch.no_grad():  # observation normalisation is part of the model (saved with the weights)
         for k in ("state", "proprio"):
             if k in obs_keys:
@@ -87,11 +114,13 @@ def split_demos(n_demos: int, val_share: float, seed: int) -> np.ndarray:
 def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512) -> dict:
     model.eval()
     loss = acc = 0.0
+    dev = next(model.parameters()).device
     for s in range(0, len(idx), batch):
         b = idx[s:s + batch]
-        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}), tokens[b])
-        loss += F.cross_entropy(logits.flatten(0, 1), tokens[b].flatten(), reduction="sum").item()
-        acc += (logits.argmax(-1) == tokens[b]).float().sum().item()
+        t = tokens[b].to(dev)
+        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}, dev), t)
+        loss += F.cross_entropy(logits.float().flatten(0, 1), t.flatten(), reduction="sum").item()
+        acc += (logits.argmax(-1) == t).float().sum().item()
     model.train()
     n = len(idx) * tokens.shape[1]
     return {"loss": loss / n, "token_acc": acc / n}
@@ -125,7 +154,16 @@ def main(argv=None):
                     help="every N steps write the checkpoint so far (record marks it partial) and the training state")
     ap.add_argument("--resume", action="store_true", help="continue from the training state of an interrupted run")
     ap.add_argument("--state", help="training-state file (default runs/train/<suite>_<out folder name>.pt)")
+    ap.add_argument("--arch", default="ours", help=f"the network: {' | '.join(ARCHS)} (ours: models/transformer.py; "
+                                                   "the others a `transformers` LM of that family, models/hf.py)")
+    add_device_args(ap, "training")
     a = ap.parse_args(argv)
+    try:   # weights stay float32; bfloat16 / float16 run the forward under autocast (mixed precision)
+        device, amp_dtype = check_device(a.device, a.dtype)
+        if a.arch not in ARCHS:
+            raise ValueError(f"--arch {a.arch!r} is unknown; valid: {', '.join(ARCHS)}")
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
 
     from suites import get_suite
     from suites.collect import load_demos
@@ -169,19 +207,29 @@ def main(argv=None):
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
     action_tok = ActionTokenizer.fit(data["actions"][train_idx].reshape(-1, data["actions"].shape[-1]),
                                      binary_dims=suite.binary_action_dims)
-    model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
-                       d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"))
+    if a.arch != "ours":
+        d["arch"] = a.arch          # in the hyper record: a resume with another --arch is refused
+    if a.dtype != "float32":
+        d["dtype"] = a.dtype        # mixed precision changes the result: part of the record too
+    try:
+        model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
+                           d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
+                           arch=a.arch)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     init_record = None
     if a.init:
         action_tok, init_record = warm_start(model, a.init, a.suite)
     tokens = action_tokens(action_tok, data["actions"])
-    model.train()
+    model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=d["lr"], weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"], pct_start=max(0.05, 2.0 / d["steps"]))
     g = torch.Generator().manual_seed(a.seed)
+    # float16 gradients underflow without loss scaling (CUDA); a disabled scaler is a no-op
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16 and device.type == "cuda")
     print(f"{len(demos)} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
           f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
-          f"torch threads {torch.get_num_threads()}")
+          f"torch threads {torch.get_num_threads()}, arch {a.arch}, {a.device} {a.dtype}")
     hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
     if a.init:
         hyper["init"] = str(a.init)
@@ -210,12 +258,16 @@ def main(argv=None):
             # episode-start action and stalls (measured on the LIBERO-Long-like object-state teacher)
             drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
             batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
-        logits = model.forward_train(to_prefix(batch), tokens[b])
-        loss = F.cross_entropy(logits.flatten(0, 1), tokens[b].flatten())
+        tb = tokens[b].to(device)
+        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
+            logits = model.forward_train(to_prefix(batch, device), tb)
+        loss = F.cross_entropy(logits.float().flatten(0, 1), tb.flatten())
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        scaler.step(opt)
+        scaler.update()
         sched.step()
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if (step + 1) % a.eval_every == 0 or step + 1 == d["steps"]:
