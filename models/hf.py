@@ -129,6 +129,7 @@ class HFCache:
     prefix_len: int
     keep: torch.Tensor | None = None
     prune_layer: int = -1
+    dropped: bool = True           # False: the pruned entries stay in the cache, masked (the reference in tests)
 
     @property
     def length(self) -> int:                   # layer 0 is never pruned (FastV's K >= 1): the logical length
@@ -164,6 +165,9 @@ class HFTokenModel(nn.Module):
     """The TokenModel contract over `transformers.AutoModelForCausalLM` (module docstring)."""
 
     is_hf = True
+    # FastV: remove the pruned entries from the deeper layers' caches (True), or keep them masked at every later
+    # forward (False: the same tokens by construction, a reference for the gather in `_pruned_keys`)
+    fastv_drop_entries = True
 
     def __init__(self, cfg: HFConfig, lm=None, action_space: str = "bins", seed: int | None = 0):
         super().__init__()
@@ -273,7 +277,7 @@ class HFTokenModel(nn.Module):
             new = copy.deepcopy(kv)
             new.batch_select_indices(rows)
         keep = None if state.keep is None else state.keep.index_select(0, rows)
-        return HFCache(new, state.prefix_len, keep, state.prune_layer)
+        return HFCache(new, state.prefix_len, keep, state.prune_layer, state.dropped)
 
     # -- action ids -----------------------------------------------------------------------------------------------
     def bins_to_ids(self, bins: torch.Tensor) -> torch.Tensor:
@@ -377,10 +381,8 @@ class HFTokenModel(nn.Module):
 
         def drop_keys(mod, args, kwargs):          # layers >= K: pruned prefix tokens are nobody's keys
             m = kwargs.get("attention_mask")
-            m = _causal(x.shape[0], S, x.dtype, x.device) if m is None else m.expand(x.shape[0], -1, -1, -1).clone()
-            pruned = torch.ones(x.shape[0], S, dtype=torch.bool, device=x.device)
-            pruned.scatter_(1, got["keep"], False)
-            kwargs["attention_mask"] = m.masked_fill(pruned[:, None, None, :], torch.finfo(m.dtype).min)
+            kwargs["attention_mask"] = _mask_pruned(_causal(x.shape[0], S, x.dtype, x.device) if m is None else m,
+                                                    got["keep"], S)
             return args, kwargs
 
         hooks = [mods[k - 1].register_forward_hook(rank)]
@@ -390,14 +392,14 @@ class HFTokenModel(nn.Module):
         finally:
             for h in hooks:
                 h.remove()
-        keep = got["keep"]
-        for i in range(k, _n_cache_layers(kv)):   # the pruned entries leave the deeper layers' caches
+        keep, drop = got["keep"], self.fastv_drop_entries
+        for i in range(k, _n_cache_layers(kv) if drop else k):   # the pruned entries leave the deeper layers' caches
             kk, vv = _layer_kv(kv, i)
             idx = keep[:, None, :, None].expand(-1, kk.shape[1], -1, kk.shape[-1])
             _set_layer_kv(kv, i, kk.gather(2, idx), vv.gather(2, idx))
         last = keep[:, -1]                         # the last kept position predicts the first action token
         logits = out.logits[torch.arange(x.shape[0], device=x.device), last]
-        return self._token_logits(logits), HFCache(kv, S, keep, k)
+        return self._token_logits(logits), HFCache(kv, S, keep, k, drop)
 
     def _pruned_keys(self, state: HFCache):
         """While decoding on a FastV cache: layers >= K see the mask's columns of the kept prefix positions and of
@@ -406,11 +408,15 @@ class HFTokenModel(nn.Module):
 
         def gather_cols(mod, args, kwargs):
             m = kwargs.get("attention_mask")
-            if m is not None:                       # None: attend to every key the layer holds (kept + actions)
+            if m is None and not state.dropped:
+                raise ValueError("FastV with masked entries needs a materialised mask; valid: eager attention")
+            if m is not None and state.dropped:     # None: attend to every key the layer holds (kept + actions)
                 B = keep.shape[0]
                 rest = torch.arange(S, m.shape[-1], device=keep.device).expand(B, -1)
                 cols = torch.cat([keep, rest], 1)[:, None, None, :].expand(-1, m.shape[1], m.shape[2], -1)
                 kwargs["attention_mask"] = m.expand(B, -1, -1, -1).gather(-1, cols)
+            elif m is not None:
+                kwargs["attention_mask"] = _mask_pruned(m, keep, S)
             return args, kwargs
         return _Hooks([mods[i].register_forward_pre_hook(gather_cols, with_kwargs=True)
                        for i in range(state.prune_layer, self.n_layers)])
@@ -428,6 +434,15 @@ class _Hooks:
     def __exit__(self, *exc):
         for h in self.handles:
             h.remove()
+
+
+def _mask_pruned(m: torch.Tensor, keep: torch.Tensor, S: int) -> torch.Tensor:
+    """An additive mask (b, 1, q, kv) with the prefix columns 0..S-1 not in `keep` (B, S') set to the minimum."""
+    B = keep.shape[0]
+    pruned = torch.ones(B, m.shape[-1], dtype=torch.bool, device=keep.device)
+    pruned[:, S:] = False
+    pruned.scatter_(1, keep, False)
+    return m.expand(B, -1, -1, -1).masked_fill(pruned[:, None, None, :], torch.finfo(m.dtype).min)
 
 
 def _causal(B: int, S: int, dtype, device) -> torch.Tensor:

@@ -78,16 +78,20 @@ def make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, i
     """A `transformers` LM of family `arch` from scratch, our teacher's size: the same width, depth and heads, and
     a SwiGLU width of 2 d (3 matrices of d x 2d: the parameters of our 2 of d x 3d)."""
     from .hf import HFConfig, HFTokenModel
-    bad = sorted(set(obs_keys) - set(HF_OBS))
-    if bad:
-        raise ValueError(f"--arch {arch} takes {' and '.join(HF_OBS)} perception, not {', '.join(bad)}; "
-                         f"valid: --obs state,proprio (or a subset)")
+    check_hf_obs(arch, obs_keys)
     cfg = HFConfig(family=arch, action_dim=samples["actions"].shape[-1], chunk=chunk, instr_len=instr_len,
                    state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
                    proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
                    d_model=d_model, n_layers=n_layers, n_heads=n_heads, ff_dim=2 * d_model, dropout=dropout,
                    suite=suite.name)
     return HFTokenModel(cfg, seed=None)          # initialised from the generator main() seeded with --seed
+
+
+def check_hf_obs(arch: str, obs_keys) -> None:
+    bad = sorted(set(obs_keys) - set(HF_OBS)) if arch != "ours" else []
+    if bad:
+        raise ValueError(f"--arch {arch} takes {' and '.join(HF_OBS)} perception, not {', '.join(bad)}; "
+                         f"valid: --obs state,proprio (or a subset)")
 
 
 def _normalised(model, samples, obs_keys):
@@ -188,6 +192,10 @@ def main(argv=None):
         d["obs_keys"] = tuple(a.obs.split(","))
     if a.state_encoder:
         d["state_encoder"] = a.state_encoder
+    try:
+        check_hf_obs(a.arch, d["obs_keys"])
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     if a.prev_action_dropout is not None:
         if not 0 <= a.prev_action_dropout < 1:
             raise SystemExit(f"--prev-action-dropout must be in [0, 1), got {a.prev_action_dropout}")
