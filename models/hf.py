@@ -451,10 +451,10 @@ def _causal(B: int, S: int, dtype, device) -> torch.Tensor:
 
 
 # -- random models, prefixes and checkpoints ----------------------------------------------------------------------
-SIZES = {  # name -> LM shape; 1b is TinyLlama-1.1B's, 100m a GPT-2-small-sized Llama
+SIZES = {  # name -> LM shape, a Llama-2 vocabulary (32000) for the big ones; 1b is TinyLlama-1.1B's shape
     "tiny": dict(d_model=64, n_layers=2, n_heads=2, ff_dim=128, extra_vocab=0),
     "small": dict(d_model=128, n_layers=4, n_heads=4, ff_dim=256, extra_vocab=0),
-    "100m": dict(d_model=768, n_layers=12, n_heads=12, ff_dim=2048, extra_vocab=32000 - 1024 - N_BINS),
+    "100m": dict(d_model=640, n_layers=12, n_heads=10, ff_dim=1728, extra_vocab=32000 - 1024 - N_BINS),
     "1b": dict(d_model=2048, n_layers=22, n_heads=32, n_kv_heads=4, ff_dim=5632, extra_vocab=32000 - 1024 - N_BINS),
 }
 
