@@ -57,7 +57,8 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
         if kind == "teacher":
             hyper = rec.get("hyper", {})
             words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
-                         f"{rec.get('n_demos')} demonstrations")
+                         f"{rec.get('n_demos')} demonstrations"
+                         + (f", a transformers {hyper['arch']} LM" if hyper.get("arch") else ""))
         elif kind == "student":
             words.append(f"of {Path(rec.get('teacher', '?')).name}")
             if "alpha" in rec:          # models.interpolate
