@@ -66,7 +66,8 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
         if kind == "teacher":
             hyper = rec.get("hyper", {})
             words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
-                         f"{rec.get('n_demos')} demonstrations")
+                         f"{rec.get('n_demos')} demonstrations"
+                         + (f", a transformers {hyper['arch']} LM" if hyper.get("arch") else ""))
         elif kind == "student":
             was = Path(rec.get("teacher", "?")).name
             now = shipped_path(ck.parent.parent.name, was)

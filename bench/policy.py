@@ -15,6 +15,7 @@ import torch
 from bench.metrics import action_l1, agreement, decode_metrics
 from decoders import get_decoder
 from models.data import pad_features, tokens_to_actions
+from models.device import model_device, sync
 
 
 class Policy(Protocol):
@@ -58,13 +59,14 @@ class TokenPolicy:
         # (key, width to zero-pad to as in training (models/data.py) or 0, numpy dtype): worked out once, not per call
         self._inputs = [(k, {"state": c.state_dim, "proprio": c.proprio_dim}.get(k, 0),
                          np.uint8 if k == "image" else np.float32) for k in self.keys]
+        self.device = model_device(model)
         self.instruction_cache = instruction_cache and hasattr(model, "encode_instruction")
         self._seeded = "seed" in self.options
         self._wants_previous = self.options.get("init") == "prev"
         # detokenizing as one table lookup: the tokenizer's decode is elementwise, so decoding every bin once gives
         # the same numbers as decoding each chunk
         self._centres = None
-        if model.vocab_size <= action_tok.n_bins:
+        if model.vocab_size <= action_tok.n_bins and not hasattr(model, "to_bins"):
             bins = np.arange(model.vocab_size)
             self._centres = action_tok.decode(np.repeat(bins[:, None], c.action_dim, 1))   # (V, action_dim)
             self._dims = np.arange(c.action_dim)
@@ -73,7 +75,7 @@ class TokenPolicy:
         self._prev_tokens = None                                # the tokens decoded at the last call
 
     def reset(self, task, episode_seed: int = 0) -> None:
-        self._instr = torch.as_tensor(self.instr_tok.encode(task.instruction)[None])
+        self._instr = torch.as_tensor(self.instr_tok.encode(task.instruction)[None]).to(self.device)
         with torch.inference_mode():
             self._instr_kv = self.model.encode_instruction(self._instr) if self.instruction_cache else None
         # Per-call seeds for random initial guesses: a function of (run seed, episode, call), so runs are repeatable
@@ -90,20 +92,28 @@ class TokenPolicy:
             v = np.asarray(obs[k], dtype=dt)
             if width and v.shape[-1] != width:
                 v = pad_features(v, width)
-            prefix[k] = torch.from_numpy(v[None])
+            prefix[k] = torch.from_numpy(v[None]).to(self.device)
         if self.model.cfg.prev_action:
             # the runner executes every action act() returns, so the previous action is the last one returned
-            prefix["prev_action"] = torch.from_numpy(self._prev[None])
+            prefix["prev_action"] = torch.from_numpy(self._prev[None]).to(self.device)
         if self._instr_kv is not None:
             prefix["instruction_kv"] = self._instr_kv
         return prefix
 
-    def _actions(self, tokens: torch.Tensor) -> np.ndarray:
-        """(B, n) tokens -> (B, chunk, action_dim) actions."""
+    def _bins(self, tokens: torch.Tensor):
+        """-> (action bins on the CPU, non-action ids among the tokens): an HF model decoding over its whole
+        vocabulary (models/hf.py, action space "vocab") maps ids to bins as OpenVLA does; a model of bins has none."""
+        to_bins = getattr(self.model, "to_bins", None)
+        bins, non_action = to_bins(tokens) if to_bins is not None else (tokens, None)
+        return bins.cpu(), non_action
+
+    def _actions(self, tokens: torch.Tensor) -> tuple[np.ndarray, int | None]:
+        """(B, n) tokens -> ((B, chunk, action_dim) actions, non-action ids among the tokens or None)."""
+        bins, non_action = self._bins(tokens)
         if self._centres is None:
-            return tokens_to_actions(self.action_tok, tokens, self.model.cfg.action_dim)
-        t = tokens.numpy().reshape(tokens.shape[0], -1, len(self._dims))
-        return self._centres[t, self._dims]
+            return tokens_to_actions(self.action_tok, bins, self.model.cfg.action_dim), non_action
+        t = bins.numpy().reshape(bins.shape[0], -1, len(self._dims))
+        return self._centres[t, self._dims], non_action
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         t0 = time.perf_counter()
@@ -113,21 +123,24 @@ class TokenPolicy:
             res, prefill_s, decode_s = self.decoder.run(
                 self.model, prefix, validate=False, previous=self._prev_tokens if self._wants_previous else None,
                 **opts)
-            actions = self._actions(res.tokens)[0]
+            actions, non_action = self._actions(res.tokens)
+            actions = actions[0]
         if self.execute is not None:
             actions = actions[:self.execute]
+        sync(self.device)
         latency = time.perf_counter() - t0
         # record keeping, outside the timed region
         m = {k: int(v[0]) for k, v in decode_metrics(res).items()}
         self.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s,
                      "tokens": int(res.tokens.shape[1]), "actions": int(actions.shape[0]), **m,
                      "converged": None if res.converged is None else bool(res.converged[0]),
-                     "token_ids": res.tokens[0].numpy(),
-                     "trajectory": None if res.trajectory is None else res.trajectory[0].numpy()}
+                     "non_action": non_action,
+                     "token_ids": res.tokens[0].cpu().numpy(),
+                     "trajectory": None if res.trajectory is None else res.trajectory[0].cpu().numpy()}
         if self.check_ar:
             with torch.inference_mode():
                 ar, _, _ = get_decoder("ar").run(self.model, prefix)
-            ar_actions = self._actions(ar.tokens)[:, :len(actions)]
+            ar_actions = self._actions(ar.tokens)[0][:, :len(actions)]
             self.last["agreement_ar"] = float(agreement(res.tokens, ar.tokens)[0])
             self.last["action_l1_ar"] = float(action_l1(actions[None], ar_actions)[0])
         self._calls += 1
@@ -140,17 +153,21 @@ class TokenPolicy:
         median seconds of a prefill, of a one-token step and of the (n-1)-token block one Jacobi pass feeds on the
         prefill's cache. Outside any act() call; the runner calls it once per episode, before the episode's clock."""
         n = self.model.tokens_per_chunk
-        one, block = torch.zeros((1, 1), dtype=torch.long), torch.zeros((1, n - 1), dtype=torch.long)
+        one = torch.zeros((1, 1), dtype=torch.long, device=self.device)
+        block = torch.zeros((1, n - 1), dtype=torch.long, device=self.device)
         times: dict[str, list[float]] = {"prefill_s": [], "step_s": [], "block_s": []}
         with torch.inference_mode():
             prefix = self._prefix(obs)
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 _, cache = self.model.prefill(prefix)
+                sync(self.device)
                 t1 = time.perf_counter()
                 self.model.forward(one, cache, cache.length)
+                sync(self.device)
                 t2 = time.perf_counter()
                 self.model.forward(block, cache, cache.prefix_len)
+                sync(self.device)
                 t3 = time.perf_counter()
                 for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2)):
                     times[k].append(v)
