@@ -41,7 +41,8 @@ def ceiling_table(eps: pd.DataFrame, decs: pd.DataFrame, t: pd.DataFrame) -> pd.
         if e.empty or d.empty:
             continue
         prefill, step, block = (float(e[c].median()) for c in CALIB)
-        overhead = float((d["latency_s"] - d["prefill_s"] - d["decode_s"]).median())
+        num = d[["latency_s", "prefill_s", "decode_s"]].apply(pd.to_numeric, errors="coerce")
+        overhead = float((num["latency_s"] - num["prefill_s"] - num["decode_s"]).median())
         n = int(d["tokens"].max())
         one_pass = prefill + block + overhead
         rows.append({"model": model, "n": n, "prefill_ms": 1e3 * prefill, "step_ms": 1e3 * step,

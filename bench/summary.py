@@ -56,7 +56,8 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
     d["hz"] = d["actions"] / d["latency_s"]
     d["chunk_hz"] = 1.0 / d["latency_s"]
     # decode only: the prefill excluded (runs recorded before prefill_s existed give NaN)
-    d["tok_s_decode"] = d["tokens"] / (d["latency_s"] - d["prefill_s"]) if "prefill_s" in d else math.nan
+    pre = pd.to_numeric(d["prefill_s"], errors="coerce") if "prefill_s" in d else math.nan   # None: expert rows
+    d["tok_s_decode"] = d["tokens"] / (d["latency_s"] - pre)
     rows = []
     for label, e in eps.groupby("method", sort=False):
         dd = d[d["method"] == label]
