@@ -187,6 +187,7 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
             r = t[(t["model"] == model) & t["decoder"].isin(JACOBI_DECODERS)]
         else:
             r = t[(t["model"] == model) & t["decoder"].isin(["early_exit", "ceed"]) & (t["sigma"] == sigma)]
+        r = r[~r["method"].str.contains("init=")] if "method" in r else r   # the seed's grid: random guesses
         if r.empty:
             return None
         r = r.iloc[0]

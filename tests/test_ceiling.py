@@ -65,3 +65,7 @@ def test_exit_point_grid_holds_sigma_below_four():
                                                                        "| 2", "| 1"]
     assert "| 100 | 150 | 1.00x | 50% | 5.00 |" in md
     assert exit_point_markdown(pd.DataFrame(rows[:-1])) is None          # the student lacks sigma = 1
+    # other initial guesses in the same run (frontier rows) are other methods: the grid keeps the seed's random one
+    labelled = [{**r, "method": f"{r['decoder']}({r['sigma']})@{r['model']}"} for r in rows]
+    prev = [{**r, "method": r["method"] + "init=prev", "tok_s_mean": 999.0} for r in labelled]
+    assert exit_point_markdown(pd.DataFrame(prev + labelled)) == md
