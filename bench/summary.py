@@ -41,7 +41,8 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
     d["hz"] = d["actions"] / d["latency_s"]
     d["chunk_hz"] = 1.0 / d["latency_s"]
     # decode only: the prefill excluded (runs recorded before prefill_s existed give NaN)
-    d["tok_s_decode"] = d["tokens"] / (d["latency_s"] - d["prefill_s"]) if "prefill_s" in d else math.nan
+    pre = pd.to_numeric(d["prefill_s"], errors="coerce") if "prefill_s" in d else math.nan   # None: expert rows
+    d["tok_s_decode"] = d["tokens"] / (d["latency_s"] - pre)
     rows = []
     for label, e in eps.groupby("method", sort=False):
         dd = d[d["method"] == label]
@@ -171,6 +172,7 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
             r = t[(t["model"] == model) & t["decoder"].isin(JACOBI_DECODERS)]
         else:
             r = t[(t["model"] == model) & t["decoder"].isin(["early_exit", "ceed"]) & (t["sigma"] == sigma)]
+        r = r[~r["method"].str.contains("init=")] if "method" in r else r   # the seed's grid: random guesses
         if r.empty:
             return None
         r = r.iloc[0]
