@@ -10,12 +10,12 @@
 #   evaluation 32 min alone):
 #     TEACHER=teacher_objects INIT=student_objects_w003 DATA=data/libero_long_demos_v5.hdf5,data/libero_long_dart_v5.hdf5 \
 #     EVERY=8 TRAJ=runs/distill/libero_long/trajectories_objects.h5 STEPS=3000 EPISODES=20 \
-#     OUT=models/checkpoints/libero_long/student_objects_states scripts/student_states.sh libero_long
+#     OUT=models/checkpoints/libero_long/student_states scripts/student_states.sh libero_long
 #   Meta-World (student trajectories 2.8 min, training 2,000 steps 17 min at one thread beside an evaluation,
 #   evaluation 8 min alone):
 #     INIT=student_onpolicy DATA=data/metaworld_demos.hdf5,data/metaworld_onpolicy_student_w003.hdf5 \
 #     TRAJ=runs/distill/metaworld/trajectories_onpolicy_student_w003.h5 STEPS=2000 \
-#     OUT=models/checkpoints/metaworld/student_states scripts/student_states.sh metaworld
+#     OUT=runs/ckpt/student_states scripts/student_states.sh metaworld
 # INIT must exist first: on LIBERO-Long-like the README's student_objects_w003 command (5,000 steps; 55 min at one thread beside another training), on
 # Meta-World scripts/onpolicy_distill.sh metaworld (student_onpolicy). UNTIL=train stops after the training.
 set -euo pipefail

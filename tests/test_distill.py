@@ -169,7 +169,7 @@ def test_student_training_resumes_bit_for_bit(teacher, tmp_path):
 def test_teacher_is_a_folder_or_a_shipped_name(tmp_path):
     assert teacher_folder("metaworld", str(tmp_path)) == tmp_path
     assert str(teacher_folder("libero_long", "teacher_objects")) == "models/checkpoints/libero_long/teacher"  # former name
-    assert str(teacher_folder("libero_long", "student_seed")) == "models/checkpoints/libero_long/student_seed"
+    assert str(teacher_folder("libero_long", "student_seed")) == "models/checkpoints/libero_long/student"
     assert str(teacher_folder("metaworld", "teacher")) == "models/checkpoints/metaworld/teacher"
 
 

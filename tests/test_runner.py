@@ -191,7 +191,7 @@ def test_list_names_suites_tasks_and_decoders(capsys):
     assert "  metaworld/student_interp: student, of teacher, interpolated 0.7 student_onpolicy + 0.3 student_states" \
         in text
     # a renamed teacher is named as it is now, with the name the student's record gave it
-    assert "  libero_long/student: student, of teacher (then named teacher_objects), labels mixed, w 0.03, 3000 steps" \
+    assert "  libero_long/student_states: student, of teacher (then named teacher_objects), labels mixed, w 0.03, 3000 steps" \
         in text
     for suite in ("metaworld", "libero_long"):          # the defaults, and why, per suite
         assert f"  {suite} default teacher: " in text and f"  {suite} default student: " in text
@@ -201,8 +201,9 @@ def test_list_names_suites_tasks_and_decoders(capsys):
 def test_former_checkpoint_names_resolve():
     from bench.methods import checkpoint_path
     assert checkpoint_path("libero_long", "teacher_objects") == checkpoint_path("libero_long", "teacher")
-    assert checkpoint_path("libero_long", "student_objects_states").name == "student"
-    assert checkpoint_path("libero_long", "student_seed").name == "student_seed"
+    assert checkpoint_path("libero_long", "student_objects_states").name == "student_states"
+    assert checkpoint_path("libero_long", "student_seed") == checkpoint_path("libero_long", "student")
+    assert checkpoint_path("metaworld", "student_seed") == checkpoint_path("metaworld", "student")
 
 
 def test_every_table_label_parses_back_to_its_method():
