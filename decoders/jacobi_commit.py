@@ -6,16 +6,16 @@ from __future__ import annotations
 import torch
 
 from .base import DecodeResult, Decoder, register
-from .jacobi import INIT_OPTIONS, initial_guess
+from .jacobi import INIT_OPTIONS, prefill_guess
 
 
-def decode_jacobi_commit(model, prefilled, n: int, init: str = "random", seed: int = 0, **_) -> DecodeResult:
+def decode_jacobi_commit(model, prefilled, n: int, init: str = "random", seed: int = 0, previous=None,
+                         **_) -> DecodeResult:
     logits, cache = prefilled
     B, start = logits.shape[0], cache.length
-    guess = initial_guess(B, n, model.vocab_size, init, seed).to(logits.device)
-    guess[:, 0] = logits.argmax(-1)                       # token 0 comes from the prefill, final at once
-    passes = torch.zeros(B, dtype=torch.long)
-    done = torch.zeros(B, dtype=torch.bool)
+    guess = prefill_guess(model, prefilled, n, init, seed, previous)   # token 0 from the prefill, final at once
+    passes = torch.zeros(B, dtype=torch.long, device=guess.device)
+    done = torch.zeros(B, dtype=torch.bool, device=guess.device)
     rows, c = [guess.clone()], 0                          # c: leading tokens final in every row of the batch
     for _ in range(n + 1):                                # n passes suffice; one spare absorbs a float32 tie
         pred = model.forward(guess[:, c:n - 1], cache, start + c).argmax(-1)   # predicts tokens c+1..n-1

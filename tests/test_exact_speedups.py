@@ -16,7 +16,8 @@ from models.tokenizers import ActionTokenizer, InstructionTokenizer
 # every registered decoder, with the options that exercise its paths (exit points that bind, pruning, tolerance)
 CASES = [("ar", {}), ("jacobi", {}), ("jacobi", {"init": "zeros"}), ("early_exit", {"sigma": 1}),
          ("early_exit", {"sigma": 2}), ("fastv", {"k": 2, "ratio": 0.5}), ("fastv", {"k": 1, "ratio": 0.0}),
-         ("one_forward", {}), ("one_forward", {"sigma": 3}), ("relaxed", {"tau": 0}), ("relaxed", {"tau": 3})]
+         ("one_forward", {}), ("one_forward", {"sigma": 3}), ("relaxed", {"tau": 0}), ("relaxed", {"tau": 3}),
+         ("jacobi_commit", {})]
 
 
 def with_instruction_kv(model, prefix):

@@ -48,9 +48,9 @@ def test_train_arch_llama_writes_a_loadable_checkpoint_and_resumes_bit_for_bit(d
     assert cfg["record"]["hyper"]["arch"] == "llama" and (tmp_path / "full" / "lm" / "model.safetensors").is_file()
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
-    with pytest.raises(SystemExit, match="other settings"):       # another architecture is not this run's state
-        train.main(["--suite", "metaworld", "--data", demos, *TINY, "--out", str(tmp_path / "x"),
-                    "--state", str(tmp_path / "s.pt"), "--resume"])
+    # another architecture is not this run's state: refused in one line (suites.cli), exit 2
+    assert train.main(["--suite", "metaworld", "--data", demos, *TINY, "--out", str(tmp_path / "x"),
+                       "--state", str(tmp_path / "s.pt"), "--resume"]) == 2
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -59,9 +59,10 @@ def test_train_arch_llama_writes_a_loadable_checkpoint_and_resumes_bit_for_bit(d
     (["--device", "tpu"], "valid: cpu, cuda"),
     (["--dtype", "float64"], "valid: float32, bfloat16, float16"),
 ])
-def test_train_errors_name_what_is_valid(demos, tmp_path, args, needle):
-    with pytest.raises(SystemExit, match="error: .*" + needle.replace("(", r"\(").replace(")", r"\)")):
-        train.main(["--suite", "metaworld", "--data", demos, *TINY, "--out", str(tmp_path / "o"), *args])
+def test_train_errors_name_what_is_valid(demos, tmp_path, args, needle, capsys):
+    assert train.main(["--suite", "metaworld", "--data", demos, *TINY, "--out", str(tmp_path / "o"), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and needle.replace("; valid:", " — valid:") in err, err
 
 
 def test_bfloat16_training_runs_under_autocast(demos, tmp_path):
@@ -118,13 +119,13 @@ def test_bench_run_takes_an_hf_checkpoint_path(hf_ckpt, tmp_path):
 ])
 def test_bench_run_errors(args, needle, capsys):
     assert bench_run.main(["--suite", "metaworld", "--workers", "1", *args]) == 2
-    assert needle in capsys.readouterr().err
+    assert needle.replace("; valid:", " — valid:") in capsys.readouterr().err     # suites.cli's one format
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present")
 def test_bench_run_refuses_cuda_without_one(capsys):
     assert bench_run.main(["--suite", "metaworld", "--workers", "1", "--device", "cuda"]) == 2
-    assert "sees no CUDA device here; valid: cpu" in capsys.readouterr().err
+    assert "sees no CUDA device here — valid: cpu" in capsys.readouterr().err
 
 
 def test_micro_hf_reports_block_costs_and_refuses_fastv_on_sdpa(tmp_path, capsys):
@@ -133,7 +134,8 @@ def test_micro_hf_reports_block_costs_and_refuses_fastv_on_sdpa(tmp_path, capsys
                 "--out", str(tmp_path)])
     rep = json.loads((tmp_path / "micro.json").read_text())
     assert len(rep["block_costs_s"]) == 4 and {r["method"] for r in rep["methods"]} == {"ar", "jacobi"}
-    with pytest.raises(SystemExit, match="'sdpa' attention does not return"):
-        micro.main(["--hf", "llama", "--size", "tiny", "--methods", "ar,fastv:k=1,ratio=0.5"])
-    with pytest.raises(SystemExit, match="unknown HF model size"):
-        micro.main(["--hf", "llama", "--size", "3m"])
+    capsys.readouterr()
+    assert micro.main(["--hf", "llama", "--size", "tiny", "--methods", "ar,fastv:k=1,ratio=0.5"]) == 2
+    assert "'sdpa' attention does not return" in capsys.readouterr().err
+    assert micro.main(["--hf", "llama", "--size", "3m"]) == 2
+    assert "unknown HF model size" in capsys.readouterr().err
