@@ -95,8 +95,12 @@ def student_teacher(suite: str) -> str:
     when that is a checkpoint shipped for the suite (teacher, teacher_state), else its path."""
     rec = json.loads((checkpoint_path(suite, "student") / "config.json").read_text())["record"]
     p = Path(rec.get("teacher", "teacher"))
-    shipped = shipped_path(suite, p.name) if p.parent.name == suite else None   # a former name resolves too
-    return shipped.name if shipped is not None else str(p)
+    if p.parent.name != suite:
+        return str(p)
+    shipped = shipped_path(suite, p.name)                   # a former name resolves too
+    if shipped is not None:
+        return shipped.name
+    return p.name if (CHECKPOINTS / suite / p.name).is_dir() else str(p)
 
 
 def make_method(suite: str, decoder: str, options: dict | None = None, model: str | None = None) -> Method:

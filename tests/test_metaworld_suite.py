@@ -33,7 +33,8 @@ def test_suite_shape(suite):
 
 def test_unknown_task_lists_valid_names(suite):
     with pytest.raises(KeyError, match="pick-place"):
-        suite.task("pick-place-v3")
+        suite.task("pick-place-v2")
+    assert suite.task("pick-place-v3").name == "pick-place"      # Meta-World's own name is an alias
     with pytest.raises(KeyError, match="valid"):
         suite.seed("nope", "eval", 0)
 
