@@ -204,6 +204,11 @@ def main(argv=None) -> int:
             print(f"error: --resume with another suite, method list or --execute than the run in {out} "
                   f"(was {old['suite']}: {old['methods']}, execute {old.get('execute')})", file=sys.stderr)
             return 2
+        was = {k: old.get(k, d) for k, d in (("device", "cpu"), ("dtype", "float32"), ("action_space", "bins"))}
+        if was != {k: config[k] for k in was}:      # rows of two devices or dtypes in one table would not compare
+            print(f"error: --resume with another --device, --dtype or --action-space than the run in {out} "
+                  f"(was {was}); valid: the same as that run", file=sys.stderr)
+            return 2
     journal = Journal(out)
     done = journal.done()
     # episode-major: an interrupted run holds about as many episodes of every task for every method (a valid, smaller

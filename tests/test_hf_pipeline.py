@@ -102,6 +102,10 @@ def test_bench_run_takes_an_hf_checkpoint_path(hf_ckpt, tmp_path):
     j = decs[decs.method.str.startswith("jacobi")]
     assert len(j) > 0 and (j.agreement_ar == 1.0).all() and (decs.non_action == 0).all()
     assert json.loads((out / "meta.json").read_text())["config"]["device"] == "cpu"
+    rc = bench_run.main(["--suite", "metaworld", "--workers", "1", "--tasks", "reach", "--episodes", "1", "--methods",
+                         f"ar@{hf_ckpt}", f"jacobi@{hf_ckpt}", f"fastv(k=1,ratio=0.5)@{hf_ckpt}", "--out", str(out),
+                         "--resume", "--dtype", "bfloat16"])
+    assert rc == 2                                        # one run, one dtype: its rows must compare
     out2 = tmp_path / "vocab"
     rc = bench_run.main(["--suite", "metaworld", "--workers", "1", "--no-plots", "--tasks", "reach", "--episodes", "1",
                          "--methods", f"ar@{hf_ckpt}", "--action-space", "vocab", "--out", str(out2)])
