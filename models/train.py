@@ -250,7 +250,8 @@ def main(argv=None):
     def record(partial: bool) -> dict:
         return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)",
                 "data": str(data_path),
-                "n_demos": len(demos), "val_demos": val_demos.tolist(), "seed": a.seed, "git_rev": git_rev(),
+                "n_demos": len(demos), "val_share": a.val_share, "val_demos": val_demos.tolist(), "seed": a.seed,
+                "git_rev": git_rev(),
                 "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
                 "hyper": hyper, "history": history,
                 **({"init_from": init_record} if init_record else {}),
