@@ -67,6 +67,11 @@ def check_run_folder(a, out: Path, labels: list[str]) -> None:
                       f"{was[0]}: {was[1]}, execute {was[2]})",
                       f"--suite {was[0]}, the methods {' '.join(was[1])}, "
                       f"{'no --execute' if was[2] is None else f'--execute {was[2]}'}; or another --out")
+    setting = {k: old.get(k, d) for k, d in (("device", "cpu"), ("dtype", "float32"), ("action_space", "bins"))}
+    asked = {"device": a.device, "dtype": a.dtype, "action_space": a.action_space}
+    if setting != asked:                            # rows of two devices or dtypes in one table would not compare
+        raise Refused(f"--resume with another --device, --dtype or --action-space than the run in {out} "
+                      f"(was {setting})", "the same as that run, or another --out")
 
 
 def check_models(suite, methods, execute: int | None) -> dict[str, str]:
