@@ -5,6 +5,7 @@ interface, so the runner treats them alike. An adapter to an outside model needs
 """
 from __future__ import annotations
 
+import copy
 import time
 import zlib
 from typing import Protocol
@@ -116,37 +117,14 @@ class TokenPolicy:
         return self._centres[t, self._dims], non_action
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            prefix = self._prefix(obs)
-            opts = {**self.options, "seed": (self._salt + self._calls) % 2**31} if self._seeded else self.options
-            res, prefill_s, decode_s = self.decoder.run(
-                self.model, prefix, validate=False, previous=self._prev_tokens if self._wants_previous else None,
-                **opts)
-            actions, non_action = self._actions(res.tokens)
-            actions = actions[0]
-        if self.execute is not None:
-            actions = actions[:self.execute]
-        sync(self.device)
-        latency = time.perf_counter() - t0
-        # record keeping, outside the timed region
-        m = {k: int(v[0]) for k, v in decode_metrics(res).items()}
-        self.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s,
-                     "tokens": int(res.tokens.shape[1]), "actions": int(actions.shape[0]), **m,
-                     "converged": None if res.converged is None else bool(res.converged[0]),
-                     "non_action": non_action,
-                     "token_ids": res.tokens[0].cpu().numpy(),
-                     "trajectory": None if res.trajectory is None else res.trajectory[0].cpu().numpy()}
-        if self.check_ar:
-            with torch.inference_mode():
-                ar, _, _ = get_decoder("ar").run(self.model, prefix)
-            ar_actions = self._actions(ar.tokens)[0][:, :len(actions)]
-            self.last["agreement_ar"] = float(agreement(res.tokens, ar.tokens)[0])
-            self.last["action_l1_ar"] = float(action_l1(actions[None], ar_actions)[0])
-        self._calls += 1
-        self._prev = np.asarray(actions[-1], dtype=np.float32).copy()
-        self._prev_tokens = res.tokens
-        return actions
+        return act_batch([self], [obs])[0]
+
+    def spawn(self) -> "TokenPolicy":
+        """Another policy on the same model, decoder and options with its own per-episode state: one per environment
+        a worker steps in lockstep (bench.batched), so their prefixes decode as one batch."""
+        other = copy.copy(self)
+        other.last, other._prev, other._prev_tokens = None, self._prev.copy(), None
+        return other
 
     def calibrate(self, obs: dict, repeats: int = 7) -> dict[str, float]:
         """The parts of the one-pass ceiling, timed in this worker on this observation's prefix with this model:
@@ -208,6 +186,75 @@ class RandomPolicy:
         a = self._rng.uniform(-1, 1, (self.chunk, self.action_dim)).astype(np.float32)
         self.last = {"latency_s": time.perf_counter() - t0, "tokens": 0, "actions": self.chunk}
         return a
+
+
+def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.ndarray]:
+    """One decoder call on the stacked prefixes of `policies` (the same model, decoder and options; each its own
+    episode) -> one action chunk per policy, and each policy's own `last` record. Latency, prefill_s and decode_s
+    are the batched call's (what each environment waited); `batch_size` and `latency_share_s` (latency / batch)
+    give the throughput view. Row i is decoded as a batch-1 call of policies[i] would be: its own initial-guess
+    seed and previous chunk, so exact decoders give the same tokens at any batch size (tests/test_batched.py)."""
+    p0, B = policies[0], len(policies)
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        prefixes = [p._prefix(o) for p, o in zip(policies, observations)]
+        prefix = prefixes[0] if B == 1 else stack_prefixes(prefixes)
+        opts = p0.options
+        if p0._seeded:
+            seeds = [(p._salt + p._calls) % 2**31 for p in policies]
+            opts = {**opts, "seed": seeds[0] if B == 1 else seeds}
+        res, prefill_s, decode_s = p0.decoder.run(
+            p0.model, prefix, validate=False, previous=_previous(policies) if p0._wants_previous else None, **opts)
+        actions, non_action = p0._actions(res.tokens)
+    if p0.execute is not None:
+        actions = actions[:, :p0.execute]
+    sync(p0.device)
+    latency = time.perf_counter() - t0
+    # record keeping, outside the timed region
+    metrics = {k: v.tolist() for k, v in decode_metrics(res).items()}
+    if p0.check_ar:
+        with torch.inference_mode():
+            ar, _, _ = get_decoder("ar").run(p0.model, prefix)
+        ar_actions = p0._actions(ar.tokens)[0][:, :actions.shape[1]]
+        agree, l1 = agreement(res.tokens, ar.tokens), action_l1(actions, ar_actions)
+    for i, p in enumerate(policies):
+        p.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s, "batch_size": B,
+                  "latency_share_s": latency / B, "tokens": int(res.tokens.shape[1]),
+                  "actions": int(actions.shape[1]), **{k: int(v[i]) for k, v in metrics.items()},
+                  "converged": None if res.converged is None else bool(res.converged[i]),
+                  "non_action": non_action if B == 1 or non_action is None else p0._bins(res.tokens[i:i + 1])[1],
+                  "token_ids": res.tokens[i].cpu().numpy(),
+                  "trajectory": None if res.trajectory is None else res.trajectory[i].cpu().numpy()}
+        if p0.check_ar:
+            p.last["agreement_ar"], p.last["action_l1_ar"] = float(agree[i]), float(l1[i])
+        p._calls += 1
+        p._prev = np.asarray(actions[i, -1], dtype=np.float32).copy()
+        p._prev_tokens = res.tokens[i:i + 1]
+    return list(actions)
+
+
+def stack_prefixes(prefixes: list[dict]) -> dict:
+    """Batch-1 prefixes -> one batch-first prefix (the cached instruction keys and values stacked too)."""
+    out = {}
+    for k, v in prefixes[0].items():
+        if k == "instruction_kv":
+            kvs = [p[k] for p in prefixes]
+            out[k] = type(v)([torch.cat(layer) for layer in zip(*(kv.k for kv in kvs))],
+                             [torch.cat(layer) for layer in zip(*(kv.v for kv in kvs))],
+                             torch.cat([kv.instruction for kv in kvs]))
+        else:
+            out[k] = torch.cat([p[k] for p in prefixes])
+    return out
+
+
+def _previous(policies) -> torch.Tensor | None:
+    """The previous chunks of a batch (B, n); a policy at its episode's first call has none: a row of -1, which the
+    initial guess reads as `random` (decoders.jacobi.initial_guess)."""
+    prev = [p._prev_tokens for p in policies]
+    if all(t is None for t in prev):
+        return None
+    like = next(t for t in prev if t is not None)
+    return torch.cat([torch.full_like(like, -1) if t is None else t for t in prev])
 
 
 def warm_up(policy, obs: dict, calls: int = 3) -> None:

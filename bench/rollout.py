@@ -1,5 +1,10 @@
 """One episode: reset on its seed, ask the policy for chunks and step them, record every call. An exception
-inside the episode (environment or policy) ends it as a failure with its error text; the run goes on."""
+inside the episode (environment or policy) ends it as a failure with its error text; the run goes on.
+
+`Episode` is the rollout as a state machine (begin; take a chunk when the action queue is empty; step one action;
+finish), so that `run_episode` and the lockstep loop of bench.batched, which steps several environments one action
+at a time and decodes for those whose queue ran dry, share one definition of an episode.
+"""
 from __future__ import annotations
 
 import time
@@ -8,53 +13,95 @@ import traceback
 import numpy as np
 
 DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
-                 "agreement_ar", "action_l1_ar", "non_action")
+                 "agreement_ar", "action_l1_ar", "non_action", "batch_size", "latency_share_s")
+
+
+class Episode:
+    def __init__(self, env, policy, task, seed: int, trace=None, max_steps: int | None = None):
+        self.env, self.policy, self.task, self.seed, self.trace = env, policy, task, seed, trace
+        self.max_steps = max_steps or task.max_steps
+        self.decodes: list[dict] = []
+        self.steps, self.success, self.subgoals, self.error, self.calib = 0, False, 0, None, {}
+        self.obs, self.queue, self.done, self.t0 = None, [], False, time.perf_counter()
+
+    def guard(self, fn, *args):
+        """Run one part of the episode; an exception ends it as a failure (its error text kept), not the run."""
+        if self.done:
+            return
+        try:
+            fn(*args)
+        except Exception as e:  # noqa: BLE001  (an episode's crash is a failed episode, not a crashed run)
+            self.fail(e)
+
+    def fail(self, e: BaseException) -> None:
+        self.error = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=3)}"
+        self.success, self.done = False, True
+
+    def begin(self) -> None:
+        self.obs, _ = self.env.reset(seed=self.seed)
+        self.policy.reset(self.task, self.seed)
+
+    def restart_clock(self) -> None:
+        """After warm-up calls on this episode's first observation: the policy's state and the clock start again."""
+        self.policy.reset(self.task, self.seed)
+        self.t0 = time.perf_counter()
+
+    def calibrate(self) -> None:
+        if hasattr(self.policy, "calibrate"):      # the one-pass ceiling's parts, on this episode's first prefix
+            t_cal = time.perf_counter()
+            self.calib = {f"calib_{k}": v for k, v in self.policy.calibrate(self.observation()).items()}
+            self.t0 += time.perf_counter() - t_cal  # not part of the episode's wall time
+        self.done = self.steps >= self.max_steps
+
+    @property
+    def needs_chunk(self) -> bool:
+        return not self.done and not self.queue
+
+    def observation(self) -> dict:
+        return _with_image(self.env, self.policy, self.obs)
+
+    def take(self, chunk) -> None:
+        """The chunk the policy returned for the current observation (its record in policy.last)."""
+        rec = self.policy.last or {}
+        self.decodes.append({"step": self.steps, **{k: rec.get(k) for k in DECODE_FIELDS}})
+        if self.trace is not None and rec.get("tokens"):
+            self.trace.decode(self.steps, rec)
+        self.queue = list(chunk)
+
+    def step(self) -> None:
+        a = self.queue.pop(0)
+        self.obs, _, terminated, truncated, info = self.env.step(a)
+        self.steps += 1
+        self.success = self.success or bool(info.get("success", False))
+        self.subgoals = max(self.subgoals, int(info.get("subgoals", 0)))
+        if self.trace is not None:
+            self.trace.step(self.steps, self.obs, a)
+        if self.success or terminated or truncated or self.steps >= self.max_steps:
+            self.done = True
+
+    def finish(self) -> tuple[dict, list[dict]]:
+        wall = time.perf_counter() - self.t0
+        if self.trace is not None:
+            self.trace.close(self.success, self.error)
+        return {"success": bool(self.success), "subgoals": int(self.subgoals), "n_subgoals": self.task.n_subgoals,
+                "steps": self.steps, "wall_s": wall, "loop_hz": self.steps / wall if wall > 0 else np.nan,
+                "error": self.error, **self.calib}, self.decodes
 
 
 def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None = None,
                 warmup_calls: int = 0) -> tuple[dict, list[dict]]:
-    max_steps = max_steps or task.max_steps
-    decodes: list[dict] = []
-    steps, success, subgoals, error, calib = 0, False, 0, None, {}
-    t0 = time.perf_counter()
-    try:
-        obs, info = env.reset(seed=seed)
-        policy.reset(task, seed)
-        if warmup_calls:
-            from bench.policy import warm_up
-            warm_up(policy, _with_image(env, policy, obs), warmup_calls)
-            policy.reset(task, seed)
-            t0 = time.perf_counter()
-        if hasattr(policy, "calibrate"):           # the one-pass ceiling's parts, on this episode's first prefix
-            t_cal = time.perf_counter()
-            calib = {f"calib_{k}": v for k, v in policy.calibrate(_with_image(env, policy, obs)).items()}
-            t0 += time.perf_counter() - t_cal      # not part of the episode's wall time
-        while steps < max_steps and not success:
-            chunk = policy.act(_with_image(env, policy, obs))
-            rec = policy.last or {}
-            row = {"step": steps, **{k: rec.get(k) for k in DECODE_FIELDS}}
-            decodes.append(row)
-            if trace is not None and rec.get("tokens"):
-                trace.decode(steps, rec)
-            for a in chunk:
-                obs, _, terminated, truncated, info = env.step(a)
-                steps += 1
-                success = success or bool(info.get("success", False))
-                subgoals = max(subgoals, int(info.get("subgoals", 0)))
-                if trace is not None:
-                    trace.step(steps, obs, a)
-                if success or terminated or truncated or steps >= max_steps:
-                    break
-            if terminated or truncated:
-                break
-    except Exception as e:  # noqa: BLE001  (an episode's crash is a failed episode, not a crashed run)
-        error = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=3)}"
-        success = False
-    wall = time.perf_counter() - t0
-    if trace is not None:
-        trace.close(success, error)
-    return {"success": bool(success), "subgoals": int(subgoals), "n_subgoals": task.n_subgoals, "steps": steps,
-            "wall_s": wall, "loop_hz": steps / wall if wall > 0 else np.nan, "error": error, **calib}, decodes
+    ep = Episode(env, policy, task, seed, trace, max_steps)
+    ep.guard(ep.begin)
+    if warmup_calls:
+        from bench.policy import warm_up
+        ep.guard(lambda: (warm_up(policy, ep.observation(), warmup_calls), ep.restart_clock()))
+    ep.guard(ep.calibrate)
+    while not ep.done:
+        ep.guard(lambda: ep.take(policy.act(ep.observation())))
+        while ep.queue and not ep.done:
+            ep.guard(ep.step)
+        # a chunk stepped to its end with the episode still going: decode again (the loop's condition)
+    return ep.finish()
 
 
 def _with_image(env, policy, obs):

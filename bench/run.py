@@ -8,98 +8,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
-import re
-import resource
 import sys
 import time
 from pathlib import Path
-
-from tqdm import tqdm
 
 from models.checkpoint import suite_names
 from suites.cli import Parser, command, int_at_least, refusing
 
 from .env_info import environment
+from .executors import EXECUTORS, execute, make_units
 from .journal import Journal
 from .methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
-from .validate import check_args, check_models, check_run_folder
-
-WARMUP_CALLS = 3
-_W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
-
-
-def _init_worker(cfg: dict) -> None:
-    import torch
-    torch.set_num_threads(cfg["threads_per_worker"])
-    from suites import get_suite
-    _W.clear()
-    _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, warm=set())
-
-
-def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None, folder: str | None = None,
-                 device: str = "cpu", dtype: str = "float32", action_space: str = "bins"):
-    from .policy import ExpertPolicy, RandomPolicy, TokenPolicy
-    if method.policy == "expert":
-        return ExpertPolicy()
-    if method.policy == "random":
-        return RandomPolicy(suite.action_dim, chunk=4, seed=seed)
-    from models.checkpoint import load_checkpoint
-    from models.device import DTYPES
-    # the folder the driver validated (bench.validate), else the method's own name for it; FastV reads attention
-    # probabilities, so a `transformers` model is loaded with eager attention for it
-    model, atok, itok, _ = load_checkpoint(folder or checkpoint_path(suite.name, method.model), suite=suite.name,
-                                           action_dim=suite.action_dim, device=device, dtype=DTYPES[dtype],
-                                           attn="eager" if method.decoder == "fastv" else None)
-    if getattr(model, "is_hf", False):
-        model.action_space = action_space
-    return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
-                       name=method.label, execute=execute)
-
-
-def run_job(job: tuple[int, str, int]) -> tuple[dict, list[dict]]:
-    from .rollout import run_episode
-    mi, task_name, episode = job
-    cfg, suite = _W["cfg"], _W["suite"]
-    method = cfg["methods"][mi]
-    task = suite.task(task_name)
-    if task_name not in _W["envs"]:
-        _W["envs"][task_name] = task.make_env()
-    if mi not in _W["policies"]:
-        _W["policies"][mi] = build_policy(method, suite, cfg["check_ar"], cfg["seed"], cfg.get("execute"),
-                                          cfg.get("checkpoints", {}).get(method.label),
-                                          cfg["device"], cfg["dtype"], cfg["action_space"])
-    policy, env = _W["policies"][mi], _W["envs"][task_name]
-    seed = suite.seed(task_name, "eval", episode)
-    trace = None
-    if cfg["trace"]:
-        from .trace import EpisodeTrace
-        path = Path(cfg["out"]) / "traces" / _safe(method.label) / f"{task_name}_ep{episode:03d}.rrd"
-        trace = EpisodeTrace(path, f"{method.label}/{task_name}/{episode}", task.instruction,
-                             {"method": method.label, "task": task_name, "episode": episode, "seed": seed},
-                             has_camera=getattr(policy, "needs_image", False))
-    warm = 0 if mi in _W["warm"] or method.policy != "token" else WARMUP_CALLS
-    ep, decs = run_episode(env, policy, task, seed, trace, warmup_calls=warm)
-    _W["warm"].add(mi)
-    key = {"method": method.label, "task": task_name, "episode": episode}
-    ep = {"suite": suite.name, **key, "seed": seed, "decoder": method.alias or method.decoder,
-          "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts), **ep,
-          "worker_pid": os.getpid(), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    return ep, [{**key, **d} for d in decs]
-
-
-def _sigma(method) -> int | None:
-    """The method's exit point with the decoder's default filled in (early_exit without sigma= runs at 16)."""
-    if method.policy != "token":
-        return None
-    from decoders import get_decoder
-    return get_decoder(method.decoder).resolve(None, **method.opts).get("sigma")
-
-
-def _safe(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", s)
-
+from .validate import check_args, check_executor, check_models, check_run_folder
+from .worker import WARMUP_CALLS
 
 def list_everything() -> str:
     from decoders import REGISTRY
@@ -154,6 +76,12 @@ def parse_args(argv):
     ap.add_argument("--out", help="run folder (default runs/<suite>/<date>_<decoder>)")
     ap.add_argument("--workers", type=int_at_least(0, " (0: one per core)"), default=0,
                     help="parallel episode processes (0 = all cores)")
+    ap.add_argument("--batch-envs", type=int_at_least(1), default=1, metavar="B",
+                    help="environments each worker steps in lockstep, their prefixes decoded as one batch (default 1)")
+    ap.add_argument("--executor", choices=EXECUTORS, default="pool",
+                    help="pool: processes on this machine; ray: Ray tasks (needs the [ray] extra)")
+    ap.add_argument("--address", help="--executor ray: an existing cluster's address (default: a local cluster "
+                                      "started for the run with --workers CPUs)")
     ap.add_argument("--threads", type=int_at_least(1), default=1,
                     help="torch threads per worker (1: several threads per process oversubscribe a loaded machine)")
     ap.add_argument("--execute", type=int_at_least(1, ", at most the chunk of every method"), metavar="K",
@@ -201,6 +129,7 @@ def main(argv=None) -> int:
     with refusing():
         check_model_options(a, methods)
     out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or ('methods' if a.methods else a.decoder or 'ar')}")
+    check_executor(a)
     check_run_folder(a, out, [m.label for m in methods])
     checkpoints = check_models(suite, methods, a.execute)
     out.mkdir(parents=True, exist_ok=True)
@@ -208,7 +137,9 @@ def main(argv=None) -> int:
     config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
               "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
               "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "device": a.device,
-              "dtype": a.dtype, "action_space": a.action_space, "warmup_calls": WARMUP_CALLS, "argv": sys.argv[1:] if argv is None else argv}
+              "dtype": a.dtype, "action_space": a.action_space, "warmup_calls": WARMUP_CALLS,
+              "batch_envs": a.batch_envs, "executor": a.executor, "address": a.address,
+              "argv": sys.argv[1:] if argv is None else argv}
     meta_path = out / "meta.json"
     journal = Journal(out)
     done = journal.done()
@@ -219,17 +150,21 @@ def main(argv=None) -> int:
     meta = {"config": config, "environment": environment(threads=a.threads, device=a.device),
             "seeds": {t: [suite.seed(t, "eval", e) for e in range(a.first_episode, a.first_episode + a.episodes)]
                       for t in tasks},
-            "models": {m.label: _model_record(a.suite, m) for m in methods}, "status": "running"}
+            "models": {m.label: _model_record(a.suite, m) for m in methods}, "cluster": {}, "status": "running"}
     meta_path.write_text(json.dumps(meta, indent=2, default=str))
     print(f"{out}: {len(methods)} method(s) x {len(tasks)} task(s) x {a.episodes} episode(s); "
           f"{len(done)} done, {len(jobs)} to run on {workers} worker(s)")
     for m in methods:
         print(f"  {m.label}: model {m.model} ({checkpoint_path(a.suite, m.model) if m.policy == 'token' else '-'})")
-    wcfg = {**config, "methods": methods, "out": str(out), "checkpoints": checkpoints}
+    # run_id: a Ray worker process outlives a run and rebuilds its state for the next; test_crash: tests only
+    # (bench.worker._crash_for_test), carried in the config so that it reaches workers of any executor
+    wcfg = {**config, "methods": methods, "out": str(out), "checkpoints": checkpoints,
+            "run_id": f"{out.resolve()}@{time.time()}", "test_crash": os.environ.get("VLA_TEST_CRASH")}
     status = "complete"
     t0 = time.perf_counter()
     try:
-        _execute(jobs, wcfg, workers, journal)
+        execute(make_units(jobs, a.batch_envs, workers), wcfg, workers, journal, len(jobs), meta["cluster"],
+                a.executor, a.address)
     except KeyboardInterrupt:
         status = "interrupted"
         print("\ninterrupted: finished episodes are saved; run again with --resume to complete", file=sys.stderr)
@@ -241,28 +176,6 @@ def main(argv=None) -> int:
         from .summary import write_summary
         print(write_summary(out, meta, with_plots=not a.no_plots))
     return 0 if status == "complete" else 130
-
-
-def _execute(jobs, wcfg, workers, journal) -> None:
-    bar = tqdm(total=len(jobs), desc="episodes", mininterval=1)
-    if workers == 1:
-        _init_worker(wcfg)
-        results = map(run_job, jobs)
-        for ep, decs in results:
-            journal.append(ep, decs)
-            bar.update()
-        bar.close()
-        return
-    ctx = mp.get_context("spawn")         # fresh interpreters: no forked torch thread pools or MuJoCo contexts
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(wcfg,), maxtasksperchild=None) as pool:
-        n = 0
-        for ep, decs in pool.imap_unordered(run_job, jobs, chunksize=1):
-            journal.append(ep, decs)
-            bar.update()
-            n += 1
-            if n % 50 == 0:
-                journal.compact()
-    bar.close()
 
 
 def check_model_options(a, methods) -> None:

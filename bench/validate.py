@@ -67,11 +67,23 @@ def check_run_folder(a, out: Path, labels: list[str]) -> None:
                       f"{was[0]}: {was[1]}, execute {was[2]})",
                       f"--suite {was[0]}, the methods {' '.join(was[1])}, "
                       f"{'no --execute' if was[2] is None else f'--execute {was[2]}'}; or another --out")
-    setting = {k: old.get(k, d) for k, d in (("device", "cpu"), ("dtype", "float32"), ("action_space", "bins"))}
-    asked = {"device": a.device, "dtype": a.dtype, "action_space": a.action_space}
-    if setting != asked:                            # rows of two devices or dtypes in one table would not compare
-        raise Refused(f"--resume with another --device, --dtype or --action-space than the run in {out} "
+    # rows of two devices, dtypes or batch sizes in one table would not compare (the executor does not matter)
+    setting = {k: old.get(k, d) for k, d in (("device", "cpu"), ("dtype", "float32"), ("action_space", "bins"),
+                                             ("batch_envs", 1))}
+    asked = {"device": a.device, "dtype": a.dtype, "action_space": a.action_space, "batch_envs": a.batch_envs}
+    if setting != asked:
+        raise Refused(f"--resume with another --device, --dtype, --action-space or --batch-envs than the run in {out} "
                       f"(was {setting})", "the same as that run, or another --out")
+
+
+def check_executor(a) -> None:
+    """--executor / --address: an address only for Ray, and Ray importable when asked for."""
+    from .executors import RAY_INSTALL, ray_available
+    if a.address and a.executor != "ray":
+        raise Refused(f"--address {a.address} without --executor ray would be ignored",
+                      "--executor ray --address ADDR, or no --address")
+    if a.executor == "ray" and not ray_available():
+        raise Refused("--executor ray: Ray is not installed in this environment", RAY_INSTALL)
 
 
 def check_models(suite, methods, execute: int | None) -> dict[str, str]:

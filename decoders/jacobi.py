@@ -18,21 +18,31 @@ from .base import DecodeResult, Decoder, Option, register
 INITS = ("random", "zeros", "prev")
 
 
-def initial_guess(batch: int, n: int, vocab: int, init: str, seed: int, previous: torch.Tensor | None = None,
+def initial_guess(batch: int, n: int, vocab: int, init: str, seed, previous: torch.Tensor | None = None,
                   step: int | None = None) -> torch.Tensor:
-    """(batch, n) guess. `prev`: the previous chunk's last action step (`step` tokens) repeated over the chunk, the
-    robot going on doing what it last did; on a call with no previous chunk (an episode's first) it is `random`."""
+    """(batch, n) guess. `seed`: one int for the batch, or one per row (a batch of independent calls, e.g. the
+    environments a runner steps in lockstep: row i is then the guess a batch-1 call with seed[i] makes). `prev`: the
+    previous chunk's last action step (`step` tokens) repeated over the chunk, the robot going on doing what it last
+    did; on a call with no previous chunk (an episode's first; in a batch, a row of -1) it is `random`."""
+    if init not in INITS:
+        raise ValueError(f"unknown init {init!r}; valid: {', '.join(INITS)}")
+    if init == "zeros":
+        return torch.zeros(batch, n, dtype=torch.long)
+    if isinstance(seed, int):
+        guess = torch.randint(0, vocab, (batch, n), generator=torch.Generator().manual_seed(seed))
+    else:
+        if len(seed) != batch:
+            raise ValueError(f"{len(seed)} seeds for a batch of {batch}; valid: one int, or one seed per row")
+        guess = torch.cat([torch.randint(0, vocab, (1, n), generator=torch.Generator().manual_seed(int(s)))
+                           for s in seed])
     if init == "prev" and previous is not None:
         if previous.shape != (batch, n):
             raise ValueError(f"previous chunk has shape {tuple(previous.shape)}, expected ({batch}, {n})")
         step = step if step and n % step == 0 else n
-        return previous[:, -step:].repeat(1, n // step)
-    if init in ("random", "prev"):
-        g = torch.Generator().manual_seed(seed)
-        return torch.randint(0, vocab, (batch, n), generator=g)
-    if init == "zeros":
-        return torch.zeros(batch, n, dtype=torch.long)
-    raise ValueError(f"unknown init {init!r}; valid: {', '.join(INITS)}")
+        repeated = previous[:, -step:].repeat(1, n // step)
+        missing = (previous < 0).any(1, keepdim=True).to(guess.device)
+        guess = torch.where(missing, guess, repeated.to(guess.device))
+    return guess
 
 
 def prefill_guess(model, prefilled, n: int, init: str, seed: int, previous=None) -> torch.Tensor:
