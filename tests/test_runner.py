@@ -7,33 +7,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 from bench import run as bench_run
 from bench.trace import entity_paths
-from models.checkpoint import save_checkpoint
-from models.tokenizers import ActionTokenizer, InstructionTokenizer
-from models.transformer import ModelConfig, TokenModel
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    """Random weights are enough to exercise the runner; the checkpoint is built, not downloaded or trained."""
-    torch.manual_seed(0)
-    cfg = ModelConfig(action_dim=4, chunk=4, d_model=32, n_layers=2, n_heads=2, instr_len=12, state_dim=39,
-                      proprio_dim=4, suite="metaworld")
-    model = TokenModel(cfg)
-    with torch.no_grad():
-        for p in model.parameters():
-            if p.dim() > 1:
-                p.normal_(0, 0.3)
-    tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
-    return save_checkpoint(tmp_path_factory.mktemp("ck") / "tiny", model.eval(), tok, InstructionTokenizer(max_len=12))
 
 
 def run(args, **kw):
