@@ -16,8 +16,9 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first, pinned to the CPU build: a plain `torch` requirement would pull a multi-GB CUDA build
 	$(BIN)/pip install -q torch==2.13.0
-	# hf: transformers for models/hf.py and its tests (about 30 s and 130 MB more; without it those tests skip)
-	$(BIN)/pip install -q -e '.[test,hf]'
+	# hf: transformers for models/hf.py and its tests (about 30 s and 130 MB more; without it those tests skip);
+	# ray: --executor ray and its tests on a local cluster (about 70 MB more; without it those tests skip)
+	$(BIN)/pip install -q -e '.[test,hf,ray]'
 	touch $@
 
 setup: $(BIN)/.installed

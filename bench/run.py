@@ -75,7 +75,8 @@ def parse_args(argv):
     ap.add_argument("--seed", type=int, default=0, help="policy seed (Jacobi's random initial guesses)")
     ap.add_argument("--out", help="run folder (default runs/<suite>/<date>_<decoder>)")
     ap.add_argument("--workers", type=int_at_least(0, " (0: one per core)"), default=0,
-                    help="parallel episode processes (0 = all cores)")
+                    help="parallel episode processes (0 = all cores); with --executor ray --address, how many units "
+                         "the episodes of one (method, task) are split into at --batch-envs > 1")
     ap.add_argument("--batch-envs", type=int_at_least(1), default=1, metavar="B",
                     help="environments each worker steps in lockstep, their prefixes decoded as one batch (default 1)")
     ap.add_argument("--executor", choices=EXECUTORS, default="pool",
