@@ -8,7 +8,7 @@
 Each cell is one `python -m bench.run` in a fresh process, its run folder under --runs; the tables (Markdown, CSV),
 the plot and the command go to --out. Timings vary with the machine's load: run it on an otherwise idle machine.
 
-Usage: python scripts/scale_bench.py [--tasks reach,push] [--episodes 10] [--workers 1,2] [--batches 1,4,16]
+Usage: python scripts/scale_bench.py [--tasks reach,push] [--episodes 16] [--workers 1,2] [--batches 1,4,16]
                                      [--method ar@teacher] [--out results/scale] [--runs runs/scale]"""
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ def plot(eps: pd.DataFrame, toks: pd.DataFrame, path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tasks", default="reach,push,drawer-open,button-press-topdown")
-    ap.add_argument("--episodes", type=int, default=10, help="per task")
+    ap.add_argument("--episodes", type=int, default=16, help="per task (>= the largest B, or its slots cannot fill)")
     ap.add_argument("--workers", type=ints, default=[1, 2])
     ap.add_argument("--batches", type=ints, default=[1, 4, 16])
     ap.add_argument("--method", default="ar@teacher", help="the method of the episodes-per-second grid")
