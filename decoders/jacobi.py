@@ -28,6 +28,15 @@ def initial_guess(batch: int, n: int, vocab: int, init: str, seed, previous: tor
         raise ValueError(f"unknown init {init!r}; valid: {', '.join(INITS)}")
     if init == "zeros":
         return torch.zeros(batch, n, dtype=torch.long)
+    missing = None
+    if init == "prev" and previous is not None:
+        if previous.shape != (batch, n):
+            raise ValueError(f"previous chunk has shape {tuple(previous.shape)}, expected ({batch}, {n})")
+        step = step if step and n % step == 0 else n
+        repeated = previous[:, -step:].repeat(1, n // step)
+        missing = (previous < 0).any(1, keepdim=True)
+        if not bool(missing.any()):
+            return repeated
     if isinstance(seed, int):
         guess = torch.randint(0, vocab, (batch, n), generator=torch.Generator().manual_seed(seed))
     else:
@@ -35,13 +44,8 @@ def initial_guess(batch: int, n: int, vocab: int, init: str, seed, previous: tor
             raise ValueError(f"{len(seed)} seeds for a batch of {batch}; valid: one int, or one seed per row")
         guess = torch.cat([torch.randint(0, vocab, (1, n), generator=torch.Generator().manual_seed(int(s)))
                            for s in seed])
-    if init == "prev" and previous is not None:
-        if previous.shape != (batch, n):
-            raise ValueError(f"previous chunk has shape {tuple(previous.shape)}, expected ({batch}, {n})")
-        step = step if step and n % step == 0 else n
-        repeated = previous[:, -step:].repeat(1, n // step)
-        missing = (previous < 0).any(1, keepdim=True).to(guess.device)
-        guess = torch.where(missing, guess, repeated.to(guess.device))
+    if missing is not None:
+        guess = torch.where(missing.to(guess.device), guess, repeated.to(guess.device))
     return guess
 
 
