@@ -111,18 +111,17 @@ def test_slots_refill_until_every_episode_ran_once(world):
 
 
 def test_cli_batch_envs_records_per_environment(tiny_ckpt, tmp_path):
+    """Through the process pool: 2 workers, 6 episodes of one (method, task) in 2 units of 3, on 3 slots each."""
     out = tmp_path / "b3"
-    assert bench_run.main(["--suite", "metaworld", "--workers", "1", "--no-plots", "--decoder", "jacobi", "--model",
-                           str(tiny_ckpt), "--tasks", "reach", "--episodes", "4", "--batch-envs", "3",
-                           "--out", str(out)]) == 0
+    args = ["--suite", "metaworld", "--no-plots", "--decoder", "jacobi", "--model", str(tiny_ckpt), "--tasks", "reach",
+            "--episodes", "6", "--out", str(out)]
+    assert bench_run.main([*args, "--workers", "2", "--batch-envs", "3"]) == 0
     eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
-    assert sorted(eps.episode) == [0, 1, 2, 3] and (eps.batch_envs == 3).all() and eps.error.isna().all()
+    assert sorted(eps.episode) == list(range(6)) and (eps.batch_envs == 3).all() and eps.error.isna().all()
     assert not decs.duplicated(["task", "episode", "step"]).any()
     assert decs.groupby("episode").size().to_dict() == {e: -(-s // 4) for e, s in zip(eps.episode, eps.steps)}
     assert decs.batch_size.max() == 3 and (decs.batch_size >= 1).all()
-    assert bench_run.main(["--suite", "metaworld", "--workers", "1", "--no-plots", "--decoder", "jacobi", "--model",
-                           str(tiny_ckpt), "--tasks", "reach", "--episodes", "4", "--out", str(out),
-                           "--resume"]) == 2          # another batch size is another run: its latencies differ
+    assert bench_run.main([*args, "--workers", "1", "--resume"]) == 2   # another batch size: latencies differ
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -132,3 +131,38 @@ def test_cli_batch_envs_records_per_environment(tiny_ckpt, tmp_path):
 def test_bad_batch_envs_is_refused(args, needle, capsys):
     assert bench_run.main(["--workers", "1", *args]) == 2
     assert needle in capsys.readouterr().err
+
+
+def _models():
+    from models.synthetic import random_model
+    yield "ours", random_model("small", 0.3, seed=4, dtype=torch.float64, image_size=16, patch=8)
+    try:
+        from models.hf import random_hf_model
+    except ImportError:                                    # transformers not installed: our model only
+        return
+    for family in ("llama", "gpt2"):
+        yield family, random_hf_model(family, "tiny", weight_std=0.1, attn="eager", chunk=4,
+                                      action_dim=4).to(torch.float64)
+
+
+@pytest.mark.parametrize("decoder,opts", [
+    ("ar", {}), ("jacobi", {}), ("jacobi_commit", {}), ("early_exit", {"sigma": 2}), ("one_forward", {}),
+    ("relaxed", {"tau": 2}), ("fastv", {"k": 1, "ratio": 0.5}),
+])
+def test_each_row_of_a_batch_decodes_as_alone_float64(decoder, opts):
+    """The decoder level under bench.policy.act_batch: a batch with one seed per row gives every row the tokens and
+    pass count of that row alone, for our model and `transformers` ones."""
+    from decoders import get_decoder
+    from models.synthetic import random_prefix
+    dec = get_decoder(decoder)
+    for name, model in _models():
+        pre, seeds = random_prefix(model.cfg, 5, seed=9), [11, 12, 13, 14, 15]
+        extra = {"seed": seeds} if "seed" in dec.options else {}
+        opts = dec.resolve(model, **opts)
+        # one seed per row is how act_batch calls (its options resolved once, then validate=False)
+        batch, _, _ = dec.run(model, pre, validate=False, **{**opts, **extra})
+        for i, s in enumerate(seeds):
+            one, _, _ = dec.run(model, {k: v[i:i + 1] for k, v in pre.items()}, validate=False,
+                                **{**opts, **({"seed": s} if extra else {})})
+            assert torch.equal(one.tokens[0], batch.tokens[i]), f"{name} {decoder}: row {i}"
+            assert int(one.forward_passes[0]) == int(batch.forward_passes[i])
