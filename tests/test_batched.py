@@ -110,6 +110,27 @@ def test_slots_refill_until_every_episode_ran_once(world):
             assert d["latency_share_s"] == pytest.approx(d["latency_s"] / d["batch_size"])
 
 
+def test_a_crash_in_a_batched_call_fails_its_episodes_and_the_rest_go_on(world, monkeypatch):
+    from bench import batched
+    suite, task, model, tok, envs = world
+    base = _policy(model, tok, "ar", {})
+    slots = list(zip(envs, [base] + [base.spawn() for _ in range(SLOTS - 1)]))
+    real, calls = batched.act_all, {"n": 0}
+
+    def flaky(policies, observations):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("simulated decoder crash")
+        return real(policies, observations)
+    monkeypatch.setattr(batched, "act_all", flaky)
+    done = {e: row for e, _, row, _ in run_lockstep(slots, task, list(range(EPISODES)),
+                                                     lambda e: suite.seed("reach", "eval", e))}
+    assert sorted(done) == list(range(EPISODES))
+    failed = [e for e, row in done.items() if row["error"]]
+    assert failed == [0, 1, 2]                 # the three slots of the second call (all in step then)
+    assert all("simulated decoder crash" in done[e]["error"] and not done[e]["success"] for e in failed)
+
+
 def test_cli_batch_envs_records_per_environment(tiny_ckpt, tmp_path):
     """Through the process pool: 2 workers, 6 episodes of one (method, task) in 2 units of 3, on 3 slots each."""
     out = tmp_path / "b3"
