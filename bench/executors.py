@@ -5,7 +5,7 @@ journal, one episode at a time as each finishes, whatever the executor.
 - pool: a process pool on this machine (spawned interpreters: no forked torch thread pools or MuJoCo contexts);
   workers push each finished episode onto a queue the driver drains while the units run.
 - ray: each unit is a Ray generator task on an existing cluster (--address) or on a local one started for the run
-  (num_cpus = workers x threads); the driver's ray.wait loop journals each episode as its task yields it. A worker
+  (num_cpus = workers x threads; `connect`, before the run folder is written); the driver's ray.wait loop journals each episode as its task yields it. A worker
   lost mid-unit has the unit rerun by Ray (max_retries); the episodes it had already yielded come again and are
   dropped at the driver, which journals each (method, task, episode) once.
 """
@@ -19,6 +19,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from tqdm import tqdm
+
+from suites.cli import Refused
 
 from .journal import EPISODE_KEY
 from .worker import _W, ensure_worker, init_worker, run_unit
@@ -75,7 +77,7 @@ def execute(units, wcfg: dict, workers: int, journal, total: int, record: dict, 
     sink = Sink(journal, total)
     try:
         if executor == "ray":
-            return _ray(units, wcfg, workers, sink, address, record)
+            return _ray(units, wcfg, sink, address, record)
         record.update(executor="pool", workers=workers, nodes=1, cpus=os.cpu_count())
         if workers == 1:
             init_worker(wcfg)
@@ -131,21 +133,36 @@ def _ray_unit(cfg, unit):
     yield from run_unit(unit)
 
 
-def _ray(units, wcfg, workers, sink, address, record: dict) -> None:
+def connect(executor: str, address: str | None, workers: int, threads: int):
+    """Before anything is written: join the cluster at --address, or start a local one with workers x threads CPUs
+    (Ray only). -> a function that leaves it again (shuts down a cluster started here; nothing for the pool)."""
+    if executor != "ray":
+        return lambda: None
     import ray
-    threads = wcfg["threads_per_worker"]
+    if ray.is_initialized():                   # the caller's own cluster (the tests share one): theirs to close
+        return lambda: None
     # workers import this checkout, not another copy of the package installed in the same environment
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
     env = {"runtime_env": {"env_vars": {"PYTHONPATH": path}}}
-    ours = not ray.is_initialized()
-    if ours:
+    try:
         if address:
             ray.init(address=address, **env)
         else:
             ray.init(num_cpus=workers * threads, include_dashboard=False, **env)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise Refused(f"--executor ray{f' --address {address}' if address else ''}: Ray could not start or join a "
+                      f"cluster ({type(e).__name__}: {e})",
+                      "the address of a running cluster (`ray start --head` prints it; 'auto' for one on this "
+                      "machine), or no --address for a local cluster") from e
+    return ray.shutdown
+
+
+def _ray(units, wcfg, sink, address, record: dict) -> None:
+    import ray
     record.update(cluster_record(ray, address))
     try:
-        task = ray.remote(num_cpus=threads, max_retries=RAY_RETRIES, retry_exceptions=False)(_ray_unit)
+        task = ray.remote(num_cpus=wcfg["threads_per_worker"], max_retries=RAY_RETRIES,
+                          retry_exceptions=False)(_ray_unit)
         cfg = ray.put(wcfg)
         pending = [task.remote(cfg, u) for u in units]
         while pending:
@@ -159,8 +176,6 @@ def _ray(units, wcfg, workers, sink, address, record: dict) -> None:
                 pending.append(gen)
     finally:
         record["duplicates_dropped"] = sink.duplicates
-        if ours:
-            ray.shutdown()
 
 
 def cluster_record(ray, address) -> dict:

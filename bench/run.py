@@ -1,7 +1,7 @@
 """The benchmark runner: python -m bench.run --suite metaworld --decoder early_exit --sigma 8
 
 Runs every (method, task, episode) on the same evaluation episodes (seeds from the suite, disjoint from the
-demonstrations), process-parallel, and writes one folder per run: episodes.parquet, decodes.parquet, meta.json,
+demonstrations), process-parallel (--workers, --batch-envs; --executor ray on a cluster), and writes one folder per run: episodes.parquet, decodes.parquet, meta.json,
 summary.md / summary.csv, plots, and with --trace one Rerun .rrd per episode. See --list for what exists.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from models.checkpoint import suite_names
 from suites.cli import Parser, command, int_at_least, refusing
 
 from .env_info import environment
-from .executors import EXECUTORS, execute, make_units
+from .executors import EXECUTORS, connect, execute, make_units
 from .journal import Journal
 from .methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
 from .validate import check_args, check_executor, check_models, check_run_folder
@@ -133,8 +133,9 @@ def main(argv=None) -> int:
     check_executor(a)
     check_run_folder(a, out, [m.label for m in methods])
     checkpoints = check_models(suite, methods, a.execute)
-    out.mkdir(parents=True, exist_ok=True)
     workers = a.workers or os.cpu_count() or 1
+    disconnect = connect(a.executor, a.address, workers, a.threads)    # a cluster that is not there: refused here
+    out.mkdir(parents=True, exist_ok=True)
     config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
               "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
               "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "device": a.device,
@@ -170,6 +171,7 @@ def main(argv=None) -> int:
         status = "interrupted"
         print("\ninterrupted: finished episodes are saved; run again with --resume to complete", file=sys.stderr)
     finally:
+        disconnect()
         journal.compact()
         meta.update(status=status, wall_s=time.perf_counter() - t0, episodes_done=len(journal.episodes))
         meta_path.write_text(json.dumps(meta, indent=2, default=str))

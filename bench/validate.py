@@ -6,6 +6,7 @@ checked against its chunk. Workers then load the folders validated here. A refus
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from decoders import get_decoder
@@ -84,6 +85,22 @@ def check_executor(a) -> None:
                       "--executor ray --address ADDR, or no --address")
     if a.executor == "ray" and not ray_available():
         raise Refused("--executor ray: Ray is not installed in this environment", RAY_INSTALL)
+    if a.address and a.address != "auto":
+        check_address(a.address)
+
+
+def check_address(address: str, timeout_s: float = 5.0) -> None:
+    """A cluster address is HOST:PORT or ray://HOST:PORT, and something listens there: ray.init on a dead address
+    waits for many minutes before it gives up, so the driver knocks first."""
+    import socket
+    m = re.fullmatch(r"(?:ray://)?\[?([^\[\]]+?)\]?:(\d+)", address)
+    valid = "HOST:PORT of a running cluster's head (`ray start --head` prints it), ray://HOST:PORT, or auto"
+    if not m:
+        raise Refused(f"--address {address} is not an address", valid)
+    try:
+        socket.create_connection((m[1], int(m[2])), timeout=timeout_s).close()
+    except OSError as e:
+        raise Refused(f"--address {address}: nothing answers there ({type(e).__name__}: {e})", valid) from e
 
 
 def check_models(suite, methods, execute: int | None) -> dict[str, str]:

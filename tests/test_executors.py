@@ -41,13 +41,14 @@ def pool_run(tiny_ckpt, tmp_path_factory):
 
 def test_ray_gives_the_pool_episodes_and_records_the_cluster(cluster, tiny_ckpt, pool_run, tmp_path):
     out = tmp_path / "ray"
+    address = cluster.get_runtime_context().gcs_address       # the module's cluster, as an existing one
     assert run(["--decoder", "ar", "--model", str(tiny_ckpt), "--episodes", "3", "--executor", "ray",
-                "--out", str(out)]) == 0
+                "--address", address, "--out", str(out)]) == 0
     assert outcomes(out) == outcomes(pool_run)
     assert len(pd.read_parquet(out / "decodes.parquet")) == len(pd.read_parquet(pool_run / "decodes.parquet"))
     meta = json.loads((out / "meta.json").read_text())
     c = meta["cluster"]
-    assert c["executor"] == "ray" and c["nodes"] == 1 and c["cpus"] == 2 and c["ray_version"] == cluster.__version__
+    assert c["address"] == address and c["executor"] == "ray" and c["nodes"] == 1 and c["cpus"] == 2 and c["ray_version"] == cluster.__version__
     assert meta["config"]["executor"] == "ray"
 
 
@@ -98,6 +99,17 @@ def test_driver_journals_an_episode_that_comes_twice_once(tmp_path):
 def test_executor_refusals(args, needle, capsys):
     assert bench_run.main(["--workers", "1", *args]) == 2
     assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("address,needle", [
+    ("127.0.0.1:1", "--address 127.0.0.1:1: nothing answers there"),     # ray.init would wait for minutes
+    ("nowhere", "--address nowhere is not an address — valid: HOST:PORT"),
+])
+def test_bad_address_is_refused_before_anything_is_written(address, needle, capsys, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "x"
+    assert bench_run.main(["--workers", "1", "--executor", "ray", "--address", address, "--out", str(out)]) == 2
+    assert needle in capsys.readouterr().err and not out.exists()
 
 
 def test_ray_missing_is_refused_with_how_to_install(monkeypatch, capsys, tmp_path):
