@@ -39,8 +39,7 @@ def run_lockstep(slots: list[tuple], task, episodes: list[int], seed_of, trace_o
         e = pending.popleft()
         env, policy = slots[i]
         seed = seed_of(e)
-        ep = Episode(env, policy, task, seed, trace_of(e, seed, policy) if trace_of else None, max_steps)
-        ep.index = e
+        ep = Episode(env, policy, task, seed, trace_of(e, seed, policy) if trace_of else None, max_steps, index=e)
         ep.guard(ep.begin)
         return ep
 

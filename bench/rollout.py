@@ -17,8 +17,9 @@ DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "ite
 
 
 class Episode:
-    def __init__(self, env, policy, task, seed: int, trace=None, max_steps: int | None = None):
-        self.env, self.policy, self.task, self.seed, self.trace = env, policy, task, seed, trace
+    def __init__(self, env, policy, task, seed: int, trace=None, max_steps: int | None = None,
+                 index: int | None = None):
+        self.env, self.policy, self.task, self.seed, self.trace, self.index = env, policy, task, seed, trace, index
         self.max_steps = max_steps or task.max_steps
         self.decodes: list[dict] = []
         self.steps, self.success, self.subgoals, self.error, self.calib = 0, False, 0, None, {}

@@ -155,7 +155,8 @@ def main(argv=None) -> int:
             "models": {m.label: _model_record(a.suite, m) for m in methods}, "cluster": {}, "status": "running"}
     meta_path.write_text(json.dumps(meta, indent=2, default=str))
     print(f"{out}: {len(methods)} method(s) x {len(tasks)} task(s) x {a.episodes} episode(s); "
-          f"{len(done)} done, {len(jobs)} to run on {workers} worker(s)")
+          f"{len(done)} done, {len(jobs)} to run on {workers} worker(s)"
+          + (f" x {a.batch_envs} environments" if a.batch_envs > 1 else "") + f" ({a.executor})")
     for m in methods:
         print(f"  {m.label}: model {m.model} ({checkpoint_path(a.suite, m.model) if m.policy == 'token' else '-'})")
     # run_id: a Ray worker process outlives a run and rebuilds its state for the next; test_crash: tests only
