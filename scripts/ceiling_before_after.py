@@ -23,6 +23,8 @@ def calls(root: Path) -> pd.DataFrame:
         d["role"] = d["method"].str.split("@").str[0]
         d["rev"], d["suite"] = rev.rstrip("0123456789"), suite
         d["machine"] = json.loads((run / "meta.json").read_text())["environment"]["device"]
+        if "decode_s" not in d:             # the revision before recorded latency and prefill only
+            d["decode_s"] = float("nan")
         rows.append(d[["rev", "suite", "role", "machine", "latency_s", "prefill_s", "decode_s", "actions"]])
     return pd.concat(rows, ignore_index=True)
 
@@ -31,8 +33,9 @@ def table(d: pd.DataFrame) -> pd.DataFrame:
     for c in ("latency_s", "prefill_s", "decode_s", "actions"):
         d[c] = pd.to_numeric(d[c], errors="coerce")
     d["overhead_s"] = d["latency_s"] - d["prefill_s"] - d["decode_s"]
+    d["after_prefill_s"] = d["latency_s"] - d["prefill_s"]
     g = d.groupby(["suite", "role", "rev"])
-    t = g[["latency_s", "prefill_s", "decode_s", "overhead_s"]].median().mul(1e3).round(3)
+    t = g[["latency_s", "prefill_s", "after_prefill_s", "decode_s", "overhead_s"]].median().mul(1e3).round(3)
     t["action_hz"] = (g["actions"].median() / g["latency_s"].median()).round(0)
     t["calls"] = g.size()
     return t.reset_index()
@@ -44,11 +47,12 @@ def main(root: str) -> None:
     print(f"# Per-call time before and after the exact speed-ups (issue 25, item 3)\n")
     print(f"Machine: {', '.join(sorted(d['machine'].unique()))}; 1 worker, 1 torch thread; medians over calls.\n"
           f"Made by `scripts/ceiling_before_after.sh` then `python scripts/ceiling_before_after.py {root}`.\n")
-    print("| suite | method | rev | call ms | prefill ms | decode ms | overhead ms | action Hz | calls |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| suite | method | rev | call ms | prefill ms | rest of the call ms | of it: decode ms | overhead ms | "
+          "action Hz | calls |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in t.itertuples():
-        print(f"| {r.suite} | {r.role} | {r.rev} | {r.latency_s:.3f} | {r.prefill_s:.3f} | {r.decode_s:.3f} | "
-              f"{r.overhead_s:.3f} | {r.action_hz:.0f} | {r.calls} |")
+        print(f"| {r.suite} | {r.role} | {r.rev} | {r.latency_s:.3f} | {r.prefill_s:.3f} | {r.after_prefill_s:.3f} | "
+              f"{r.decode_s:.3f} | {r.overhead_s:.3f} | {r.action_hz:.0f} | {r.calls} |".replace("nan", "-"))
     print("\n| suite | ceiling before (AR / sigma=1 call) | after | sigma=1 call, after vs before | "
           "one_forward call vs sigma=1 before | AR call, after vs before |")
     print("|---|---|---|---|---|---|")
