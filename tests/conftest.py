@@ -21,14 +21,20 @@ torch.set_num_threads(1)
 def tiny_ckpt(tmp_path_factory):
     """A tiny Meta-World checkpoint for runner tests: random weights are enough to exercise the runner; it is built,
     not downloaded or trained."""
+    tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
+    return save_checkpoint(tmp_path_factory.mktemp("ck") / "tiny", tiny_model().eval(), tok,
+                           InstructionTokenizer(max_len=12))
+
+
+def tiny_model() -> TokenModel:
+    """The tiny config with seeded random weights (std 0.3, so that argmaxes are not all ties)."""
     torch.manual_seed(0)
     model = TokenModel(tiny_config())
     with torch.no_grad():
         for p in model.parameters():
             if p.dim() > 1:
                 p.normal_(0, 0.3)
-    tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
-    return save_checkpoint(tmp_path_factory.mktemp("ck") / "tiny", model.eval(), tok, InstructionTokenizer(max_len=12))
+    return model
 
 
 def tiny_config() -> ModelConfig:

@@ -11,10 +11,9 @@ from bench.batched import run_lockstep
 from bench.policy import TokenPolicy
 from bench.rollout import Episode, run_episode
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
-from models.transformer import TokenModel
 from suites import get_suite
 
-from conftest import tiny_config
+from conftest import tiny_model
 
 EPISODES, SLOTS = 7, 3
 
@@ -43,13 +42,7 @@ class Cut:
 def world():
     suite = get_suite("metaworld")
     task = suite.task("reach")
-    torch.manual_seed(0)
-    model = TokenModel(tiny_config())
-    with torch.no_grad():
-        for p in model.parameters():
-            if p.dim() > 1:
-                p.normal_(0, 0.3)
-    model = model.double().eval()
+    model = tiny_model().double().eval()
     tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
     envs = [Cut(task.make_env()) for _ in range(SLOTS)]
     return suite, task, model, tok, envs
