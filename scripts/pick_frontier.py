@@ -1,0 +1,87 @@
+"""Pick the best exact and the best lossy decoder of a run by a rule fixed before the confirmation episodes are seen.
+
+    python scripts/pick_frontier.py RUN [RUN ...] --reference ar@teacher [--margin 3] [--json F]
+
+Several runs of the same episodes pool their candidates; each method's speedup is over its own run's reference
+(tok/s are comparable within a run only), its paired difference against its own run's reference episodes.
+
+Exact: a Jacobi-family decoder run to convergence (jacobi, jacobi_commit, any init) on the reference's own model:
+its output is the reference's greedy AR output, so its success is AR's by construction (checked here: every episode's
+outcome must equal the reference's). Lossy: every other method. The best of each is the one with the highest
+speedup (the run's mean tok/s over the reference's, prefill included), a lossy one only if its paired success
+difference against the reference (bench.paired) is at least -margin points. Prints the choice with every
+candidate's numbers, so the reader sees what it beat.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.paired import paired_difference  # noqa: E402
+
+EXACT = {"jacobi", "jacobi_commit"}
+
+
+def candidates(run: Path, reference: str) -> pd.DataFrame:
+    table = pd.read_csv(run / "summary.csv")
+    eps = pd.read_parquet(run / "episodes.parquet")
+    eps = eps[eps["error"].isna()] if "error" in eps else eps
+    if reference not in set(table["method"]):
+        raise SystemExit(f"error: {reference!r} is not a method of {run}; valid: {', '.join(table['method'])}")
+    ref = table.set_index("method").loc[reference]
+    ref_eps = eps[eps["method"] == reference]
+    rows = []
+    for r in table.itertuples():
+        if r.method == reference:
+            continue
+        d = paired_difference(ref_eps, eps[eps["method"] == r.method], n_boot=2000)
+        exact = r.decoder in EXACT and r.model == ref["model"]
+        if exact and (d["only_a"] or d["only_b"]):
+            raise SystemExit(f"error: {r.method} is exact by construction but {d['only_a'] + d['only_b']} episodes "
+                             "differ from the reference: a bug, not a choice")
+        rows.append({"method": r.method, "exact": exact, "speedup": r.speedup, "ceiling_share": r.ceiling_share,
+                     "iterations": r.iterations, "success": 100 * r.success, "difference": d["difference"],
+                     "lo": d["lo"], "hi": d["hi"], "pairs": d["pairs"], "run": str(run)})
+    return pd.DataFrame(rows)
+
+
+def pick(runs: list[Path], reference: str, margin: float) -> dict:
+    cand = pd.concat([candidates(r, reference) for r in runs], ignore_index=True)
+    dup = cand["method"].duplicated()
+    if dup.any():
+        raise SystemExit(f"error: {sorted(set(cand['method'][dup]))} appear in more than one run; valid: each "
+                         "method in one run")
+    cand = cand.sort_values("speedup", ascending=False)
+    exact = cand[cand["exact"]]
+    lossy = cand[~cand["exact"] & (cand["difference"] >= -margin)]
+    return {"runs": [str(r) for r in runs], "reference": reference, "margin": margin,
+            "best_exact": exact.iloc[0]["method"] if len(exact) else None,
+            "best_lossy": lossy.iloc[0]["method"] if len(lossy) else None,
+            "candidates": cand.to_dict("records")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", type=Path, nargs="+")
+    ap.add_argument("--reference", default="ar@teacher")
+    ap.add_argument("--margin", type=float, default=3.0, help="points a lossy method may lose (paired)")
+    ap.add_argument("--json", type=Path, help="also write the choice and its candidates here")
+    a = ap.parse_args(argv)
+    res = pick(a.runs, a.reference, a.margin)
+    print(f"{'method':38s} exact speedup  share  iter  success  paired vs {a.reference}")
+    for c in res["candidates"]:
+        print(f"{c['method']:38s} {'yes' if c['exact'] else '   '}   {c['speedup']:5.2f}x  {100 * c['ceiling_share']:4.0f}%"
+              f"  {c['iterations']:5.2f}  {c['success']:5.1f}  {c['difference']:+5.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]")
+    print(f"best exact: {res['best_exact']}; best lossy within {a.margin:g} points: {res['best_lossy']}")
+    if a.json:
+        a.json.write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
