@@ -9,7 +9,9 @@ Exact: a Jacobi-family decoder run to convergence (jacobi, jacobi_commit, any in
 its output is the reference's greedy AR output, so its success is AR's by construction (checked here: every episode's
 outcome must equal the reference's). Lossy: every other method. The best of each is the one with the highest
 speedup (the run's mean tok/s over the reference's, prefill included), a lossy one only if its paired success
-difference against the reference (bench.paired) is at least -margin points. Prints the choice with every
+difference against the reference (bench.paired) is at least -margin points. Speedups within --tie (5%) of the best
+are a tie (e.g. sigma = 1 on two students of one size: the same cost, timing noise between them); a tie goes to the
+higher paired difference. Prints the choice with every
 candidate's numbers, so the reader sees what it beat.
 """
 from __future__ import annotations
@@ -50,7 +52,15 @@ def candidates(run: Path, reference: str) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def pick(runs: list[Path], reference: str, margin: float) -> dict:
+def best(cand: pd.DataFrame, tie: float) -> str | None:
+    """The fastest candidate; among those within `tie` of its speedup, the one with the highest paired difference."""
+    if cand.empty:
+        return None
+    near = cand[cand["speedup"] >= (1 - tie) * cand["speedup"].max()]
+    return near.sort_values(["difference", "speedup"], ascending=False).iloc[0]["method"]
+
+
+def pick(runs: list[Path], reference: str, margin: float, tie: float = 0.05) -> dict:
     cand = pd.concat([candidates(r, reference) for r in runs], ignore_index=True)
     dup = cand["method"].duplicated()
     if dup.any():
@@ -59,9 +69,8 @@ def pick(runs: list[Path], reference: str, margin: float) -> dict:
     cand = cand.sort_values("speedup", ascending=False)
     exact = cand[cand["exact"]]
     lossy = cand[~cand["exact"] & (cand["difference"] >= -margin)]
-    return {"runs": [str(r) for r in runs], "reference": reference, "margin": margin,
-            "best_exact": exact.iloc[0]["method"] if len(exact) else None,
-            "best_lossy": lossy.iloc[0]["method"] if len(lossy) else None,
+    return {"runs": [str(r) for r in runs], "reference": reference, "margin": margin, "tie": tie,
+            "best_exact": best(exact, tie), "best_lossy": best(lossy, tie),
             "candidates": cand.to_dict("records")}
 
 
@@ -70,14 +79,16 @@ def main(argv=None) -> int:
     ap.add_argument("runs", type=Path, nargs="+")
     ap.add_argument("--reference", default="ar@teacher")
     ap.add_argument("--margin", type=float, default=3.0, help="points a lossy method may lose (paired)")
+    ap.add_argument("--tie", type=float, default=0.05, help="speedups within this share of the best are a tie")
     ap.add_argument("--json", type=Path, help="also write the choice and its candidates here")
     a = ap.parse_args(argv)
-    res = pick(a.runs, a.reference, a.margin)
+    res = pick(a.runs, a.reference, a.margin, a.tie)
     print(f"{'method':38s} exact speedup  share  iter  success  paired vs {a.reference}")
     for c in res["candidates"]:
         print(f"{c['method']:38s} {'yes' if c['exact'] else '   '}   {c['speedup']:5.2f}x  {100 * c['ceiling_share']:4.0f}%"
               f"  {c['iterations']:5.2f}  {c['success']:5.1f}  {c['difference']:+5.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]")
-    print(f"best exact: {res['best_exact']}; best lossy within {a.margin:g} points: {res['best_lossy']}")
+    print(f"best exact: {res['best_exact']}; best lossy within {a.margin:g} points: {res['best_lossy']} "
+          f"(speedups within {100 * a.tie:g}% tie, broken by the paired difference)")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
     return 0
