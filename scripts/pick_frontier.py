@@ -40,16 +40,40 @@ def candidates(run: Path, reference: str) -> pd.DataFrame:
     rows = []
     for r in table.itertuples():
         if r.method == reference:
+            rows.append({"method": r.method, "reference": True, **_figures(r), "run": str(run)})
             continue
         d = paired_difference(ref_eps, eps[eps["method"] == r.method], n_boot=2000)
         exact = r.decoder in EXACT and r.model == ref["model"]
         if exact and (d["only_a"] or d["only_b"]):
             raise SystemExit(f"error: {r.method} is exact by construction but {d['only_a'] + d['only_b']} episodes "
                              "differ from the reference: a bug, not a choice")
-        rows.append({"method": r.method, "exact": exact, "speedup": r.speedup, "ceiling_share": r.ceiling_share,
-                     "iterations": r.iterations, "success": 100 * r.success, "difference": d["difference"],
-                     "lo": d["lo"], "hi": d["hi"], "pairs": d["pairs"], "run": str(run)})
+        rows.append({"method": r.method, "reference": False, "exact": exact, **_figures(r),
+                     "difference": d["difference"], "lo": d["lo"], "hi": d["hi"], "pairs": d["pairs"],
+                     "won": d["only_b"], "lost": d["only_a"], "run": str(run)})
     return pd.DataFrame(rows)
+
+
+def _figures(r) -> dict:
+    return {"speedup": r.speedup, "speedup_decode": r.speedup_decode, "tok_s": r.tok_s_mean,
+            "tok_s_decode": r.tok_s_decode_mean, "action_hz": r.hz, "ceiling_share": r.ceiling_share,
+            "ceiling": r.ceiling, "iterations": r.iterations, "success": 100 * r.success,
+            "success_lo": 100 * r.success_lo, "success_hi": 100 * r.success_hi, "episodes": r.episodes}
+
+
+def markdown(res: dict) -> str:
+    """Every row of the runs: both tok/s conventions, the share of the ceiling, success and the paired difference."""
+    head = ["method", "tok/s", "decode-only tok/s", "speedup", "decode-only", "% of ceiling", "action Hz",
+            "iterations", "success [95% CI]", f"paired vs {res['reference']} [95% CI]", "won / lost"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in res["rows"]:
+        paired = ("(reference)" if c["reference"] else
+                  f"{c['difference']:+.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]" + (" exact" if c.get("exact") else ""))
+        won = "" if c["reference"] else f"{int(c['won'])} / {int(c['lost'])}"
+        out.append(f"| {c['method']} | {c['tok_s']:.0f} | {c['tok_s_decode']:.0f} | {c['speedup']:.2f}x | "
+                   f"{c['speedup_decode']:.2f}x | {100 * c['ceiling_share']:.0f}% | {c['action_hz']:.0f} | "
+                   f"{c['iterations']:.2f} | {c['success']:.1f} [{c['success_lo']:.1f}, {c['success_hi']:.1f}] | "
+                   f"{paired} | {won} |")
+    return "\n".join(out) + "\n"
 
 
 def best(cand: pd.DataFrame, tie: float) -> str | None:
@@ -61,7 +85,8 @@ def best(cand: pd.DataFrame, tie: float) -> str | None:
 
 
 def pick(runs: list[Path], reference: str, margin: float, tie: float = 0.05) -> dict:
-    cand = pd.concat([candidates(r, reference) for r in runs], ignore_index=True)
+    allrows = pd.concat([candidates(r, reference) for r in runs], ignore_index=True)
+    cand = allrows[~allrows["reference"]]
     dup = cand["method"].duplicated()
     if dup.any():
         raise SystemExit(f"error: {sorted(set(cand['method'][dup]))} appear in more than one run; valid: each "
@@ -71,7 +96,8 @@ def pick(runs: list[Path], reference: str, margin: float, tie: float = 0.05) -> 
     lossy = cand[~cand["exact"] & (cand["difference"] >= -margin)]
     return {"runs": [str(r) for r in runs], "reference": reference, "margin": margin, "tie": tie,
             "best_exact": best(exact, tie), "best_lossy": best(lossy, tie),
-            "candidates": cand.to_dict("records")}
+            "candidates": cand.to_dict("records"),
+            "rows": allrows.sort_values(["reference", "speedup"], ascending=[False, False]).to_dict("records")}
 
 
 def main(argv=None) -> int:
@@ -81,6 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--margin", type=float, default=3.0, help="points a lossy method may lose (paired)")
     ap.add_argument("--tie", type=float, default=0.05, help="speedups within this share of the best are a tie")
     ap.add_argument("--json", type=Path, help="also write the choice and its candidates here")
+    ap.add_argument("--markdown", type=Path, help="also write every row as a markdown table here")
     a = ap.parse_args(argv)
     res = pick(a.runs, a.reference, a.margin, a.tie)
     print(f"{'method':38s} exact speedup  share  iter  success  paired vs {a.reference}")
@@ -91,6 +118,8 @@ def main(argv=None) -> int:
           f"(speedups within {100 * a.tie:g}% tie, broken by the paired difference)")
     if a.json:
         a.json.write_text(json.dumps(res, indent=1))
+    if a.markdown:
+        a.markdown.write_text(markdown(res))
     return 0
 
 
