@@ -30,6 +30,9 @@ EXACT = {"jacobi", "jacobi_commit"}
 
 
 def candidates(run: Path, reference: str) -> pd.DataFrame:
+    missing = [f for f in ("summary.csv", "episodes.parquet") if not (run / f).is_file()]
+    if missing:
+        raise SystemExit(f"error: {run} has no {' or '.join(missing)}; valid: a finished run folder of bench.run")
     table = pd.read_csv(run / "summary.csv")
     eps = pd.read_parquet(run / "episodes.parquet")
     eps = eps[eps["error"].isna()] if "error" in eps else eps
@@ -62,14 +65,16 @@ def _figures(r) -> dict:
 
 def markdown(res: dict) -> str:
     """Every row of the runs: both tok/s conventions, the share of the ceiling, success and the paired difference."""
-    head = ["method", "tok/s", "decode-only tok/s", "speedup", "decode-only", "% of ceiling", "action Hz",
+    several = len(res["runs"]) > 1                   # each row's speedup is over its own run's reference
+    head = (["run"] if several else []) + ["method", "tok/s", "decode-only tok/s", "speedup", "decode-only", "% of ceiling", "action Hz",
             "iterations", "success [95% CI]", f"paired vs {res['reference']} [95% CI]", "won / lost"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in res["rows"]:
         paired = ("(reference)" if c["reference"] else
                   f"{c['difference']:+.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]" + (" exact" if c.get("exact") else ""))
         won = "" if c["reference"] else f"{int(c['won'])} / {int(c['lost'])}"
-        out.append(f"| {c['method']} | {c['tok_s']:.0f} | {c['tok_s_decode']:.0f} | {c['speedup']:.2f}x | "
+        run = f"{Path(c['run']).name} | " if several else ""
+        out.append(f"| {run}{c['method']} | {c['tok_s']:.0f} | {c['tok_s_decode']:.0f} | {c['speedup']:.2f}x | "
                    f"{c['speedup_decode']:.2f}x | {100 * c['ceiling_share']:.0f}% | {c['action_hz']:.0f} | "
                    f"{c['iterations']:.2f} | {c['success']:.1f} [{c['success_lo']:.1f}, {c['success_hi']:.1f}] | "
                    f"{paired} | {won} |")
