@@ -11,7 +11,7 @@ Two ceilings, because the runs before the speed-ups carry no calibration:
 Shares of the measured ceiling use the same statistic as it, medians: AR's median call over the method's, in its own
 run, over the ceiling (so a sigma = 1 row of an after run is 100% by definition, and a before row is comparable).
 The modelled share is bench.run's: the mean-tok/s speedup (prefill included) over the modelled ceiling.
-Rows are matched by method label after the checkpoint renames (docs/decisions.md, "Checkpoint names").
+Rows are matched by method label, former checkpoint names mapped to today's by the suite's names.json aliases.
 """
 from __future__ import annotations
 
@@ -22,22 +22,27 @@ from pathlib import Path
 
 import pandas as pd
 
-RENAMES = {"teacher_objects": "teacher", "student_objects_states": "student_states", "student_objects": "student"}
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from models.checkpoint import suite_names  # noqa: E402
+
 ONE_PASS = "early_exit(sigma=1)@"
 
 
-def canonical(method: str) -> str:
+def canonical(method: str, aliases: dict) -> str:
+    """Today's label: former checkpoint names replaced, `ceed(...)` written as the early exit it is."""
     head, _, model = method.rpartition("@")
     head = head.replace("ceed(", "early_exit(")
-    return f"{head}@{RENAMES.get(model, model)}"
+    return f"{head}@{aliases.get(model, model)}"
 
 
 def load(run: Path) -> tuple[str, pd.DataFrame, dict]:
     if not (run / "summary.csv").is_file():
         raise SystemExit(f"error: {run} has no summary.csv; valid: a finished run folder of bench.run")
     meta = json.loads((run / "meta.json").read_text())
+    suite = meta["config"]["suite"]
+    aliases = suite_names(suite).get("aliases", {})
     t = pd.read_csv(run / "summary.csv")
-    t["key"] = t["method"].map(canonical)
+    t["key"] = t["method"].map(lambda m: canonical(m, aliases))
     ar = t[t["key"] == "ar@teacher"]
     if ar.empty:
         raise SystemExit(f"error: {run} has no teacher AR row to divide by; valid: a run with ar@teacher")
@@ -45,7 +50,7 @@ def load(run: Path) -> tuple[str, pd.DataFrame, dict]:
     t["speedup_median"] = ar["latency_ms_median"].iloc[0] / t["latency_ms_median"]
     one = t[t["key"].str.startswith(ONE_PASS)]
     measured = float(one["speedup_median"].median()) if len(one) else None
-    return meta["config"]["suite"], t, {"run": str(run), "measured": measured,
+    return suite, t, {"run": str(run), "measured": measured,
                                         "revision": meta["environment"]["git_revision"][:7]}
 
 

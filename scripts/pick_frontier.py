@@ -11,8 +11,7 @@ outcome must equal the reference's). Lossy: every other method. The best of each
 speedup (the run's mean tok/s over the reference's, prefill included), a lossy one only if its paired success
 difference against the reference (bench.paired) is at least -margin points. Speedups within --tie (5%) of the best
 are a tie (e.g. sigma = 1 on two students of one size: the same cost, timing noise between them); a tie goes to the
-higher paired difference. Prints the choice with every
-candidate's numbers, so the reader sees what it beat.
+higher paired difference. Prints the choice with every candidate's numbers, so the reader sees what it beat.
 """
 from __future__ import annotations
 
