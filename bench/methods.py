@@ -78,7 +78,9 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
             else:
                 words.append(f"labels {rec.get('labels')}, w {rec.get('w')}, {rec.get('steps')} steps"
                              + (f" from {Path(rec['init']).name}" if rec.get("init") else "")
-                             + (", with its own Jacobi states" if rec.get("student_states") else ""))
+                             + (", with its own Jacobi states" if rec.get("student_states") else "")
+                             + (f", {rec['fused_share']:g} of L_C's states one_forward's whole random guess"
+                                if rec.get("fused_share") else ""))
             passes = rec.get("val_jacobi_passes")
             if passes:
                 words.append(f"validation Jacobi passes {passes['teacher']:.2f} (teacher) -> {passes['student']:.2f}")
@@ -86,14 +88,14 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
     return rows
 
 
-def has_student(suite: str) -> bool:
-    return (checkpoint_path(suite, "student") / "config.json").is_file()
+def has_student(suite: str, name: str = "student") -> bool:
+    return (checkpoint_path(suite, name) / "config.json").is_file()
 
 
-def student_teacher(suite: str) -> str:
-    """The model the suite's shipped student was distilled from (its checkpoint record's `teacher`): a model name
-    when that is a checkpoint shipped for the suite (teacher, teacher_state), else its path."""
-    rec = json.loads((checkpoint_path(suite, "student") / "config.json").read_text())["record"]
+def student_teacher(suite: str, name: str = "student") -> str:
+    """The model the suite's shipped student `name` was distilled from (its checkpoint record's `teacher`): a model
+    name when that is a checkpoint shipped for the suite (teacher, teacher_state), else its path."""
+    rec = json.loads((checkpoint_path(suite, name) / "config.json").read_text())["record"]
     p = Path(rec.get("teacher", "teacher"))
     if p.parent.name != suite:
         return str(p)

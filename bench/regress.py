@@ -43,6 +43,8 @@ STUDENT_METHODS = [("consistency", "jacobi", {}, "student"), ("ceed(sigma=16)", 
                    ("one_forward(sigma=1)@student", "one_forward", {"sigma": 1}, "student"),
                    ("one_forward(sigma=2)@student", "one_forward", {"sigma": 2}, "student"),
                    ("relaxed(tau=2)@student", "relaxed", {"tau": 2}, "student")]
+# the student trained for one_forward's fused pass (issue 25 item 5), where one is shipped for the suite's teacher
+FUSED_METHODS = [("one_forward(sigma=1)@student_fused", "one_forward", {"sigma": 1}, "student_fused")]
 BATCH = 16
 
 
@@ -110,7 +112,9 @@ def with_instruction_kv(model, prefix: dict) -> dict:
 
 def methods_for(suite: str):
     # the prefixes are the teacher's observations: the student rows need a student distilled from that teacher
-    return METHODS + (STUDENT_METHODS if has_student(suite) and student_teacher(suite) == "teacher" else [])
+    of_teacher = [rows for name, rows in (("student", STUDENT_METHODS), ("student_fused", FUSED_METHODS))
+                  if has_student(suite, name) and student_teacher(suite, name) == "teacher"]
+    return METHODS + [m for rows in of_teacher for m in rows]
 
 
 def deterministic_figures(suite: str) -> dict[str, dict]:

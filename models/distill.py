@@ -148,6 +148,18 @@ def consistency_loss(student, prefix: dict, y_state: torch.Tensor, y_star: torch
     return F.kl_div(logq, target, log_target=True, reduction="none").sum(-1).sum(-1).mean()
 
 
+def fused_states(states: torch.Tensor, first_rows: torch.Tensor, share: float, vocab: int,
+                 g: torch.Generator) -> torch.Tensor:
+    """--fused-share (not the seed's): a `share` of the batch's L_C states (B, n) become the state one_forward's
+    fused pass starts from, a whole random guess. A Jacobi trajectory's row 0 (`first_rows`) is a random guess whose
+    token 0 is already the prefill's final token; one_forward guesses token 0 too, so its position 1 reads a random
+    token the seed's trajectories never hold. The chosen rows become row 0 with token 0 redrawn uniformly."""
+    pick = torch.rand(states.shape[0], generator=g) < share
+    fused = first_rows.clone()
+    fused[:, 0] = torch.randint(0, vocab, (states.shape[0],), generator=g)
+    return torch.where(pick[:, None], fused, states)
+
+
 def ar_loss(student, prefix: dict, labels: torch.Tensor) -> torch.Tensor:
     """Eq. 6 with the labels given: teacher-forced cross-entropy summed over positions, averaged over the batch."""
     logits = student.forward_train(prefix, labels)
@@ -198,11 +210,12 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
                   batch: int, lr: float, w: float, labels: str, consistency: bool, delta_q: float, seed: int,
                   record_extra: dict, state_path: Path | None = None, save_every: int = 0,
                   resume: bool = False, target: str = "student", init_path: Path | None = None,
-                  device="cpu", amp_dtype=torch.float32) -> dict:
+                  device="cpu", amp_dtype=torch.float32, fused_share: float = 0.0) -> dict:
     """Stage 2. With `state_path` and `save_every`, every `save_every` steps the training state is written, and
     `resume` continues from it bit for bit (the settings must match). `init_path` (not the seed's) starts the
     student from an earlier student of the same teacher instead of the teacher itself: more consistency steps
-    without repeating the first ones; the trajectories, labels and the reference passes stay the teacher's."""
+    without repeating the first ones; the trajectories, labels and the reference passes stay the teacher's.
+    `fused_share` (not the seed's): that share of L_C's states is one_forward's fused-pass state (`fused_states`)."""
     if target not in TARGETS:
         raise ValueError(f"unknown consistency target {target!r}; valid: {', '.join(TARGETS)}")
     teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path, device=device)
@@ -233,6 +246,8 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         hyper["target"] = target
     if init_path is not None:
         hyper["init"] = str(init_path)
+    if fused_share:
+        hyper["fused_share"] = fused_share
     if amp_dtype != torch.float32:                # mixed precision changes the result: part of the settings
         hyper["dtype"] = str(amp_dtype).removeprefix("torch.")
     t0, history, start = time.time(), [], 0
@@ -249,7 +264,10 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
             loss_c = torch.zeros((), device=device)
             if consistency:
                 j = (torch.rand(batch, generator=g) * (passes[b] + 1).float()).long()     # a random row 0..passes
-                loss_c = consistency_loss(student, pre, traj_t[b, j].to(device), y_star[b].to(device), teacher)
+                state = traj_t[b, j]
+                if fused_share:          # drawn only when set, so the seed's recipe keeps its random stream
+                    state = fused_states(state, traj_t[b, 0], fused_share, student.vocab_size, g)
+                loss_c = consistency_loss(student, pre, state.to(device), y_star[b].to(device), teacher)
         loss = loss_c.float() + w * loss_ar.float()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -269,7 +287,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     student_passes = mean_jacobi_passes(student, data, val_idx)
     record = {"kind": "student", "objective": "L_C + w L_AR (consistency distillation, mixed labels)",
               "teacher": str(teacher_path), "labels": labels, "w": w, "consistency": consistency,
-              "consistency_target": target, "init": str(init_path) if init_path else None,
+              "consistency_target": target, "fused_share": fused_share, "init": str(init_path) if init_path else None,
               "init_record": init_chain, "delta_max": delta_max, "delta_quantile": delta_q,
               "gt_label_share": float((traj["teacher_l1"] > delta_max).mean()) if labels == "mixed" else None,
               "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_rev(),
@@ -313,6 +331,9 @@ def main(argv=None):
                     help="delta_max = this quantile of teacher-vs-demo L1 (0.9: the farthest 10%% use the demo)")
     ap.add_argument("--init", help="stage 2: start the student from this student of the same teacher (a folder "
                                    "or a shipped name) instead of the teacher")
+    ap.add_argument("--fused-share", type=number_in(0, 1), default=0.0,
+                    help="share of L_C's states that are a whole random guess, token 0 included: the state "
+                         "one_forward's fused pass starts from (not the seed's; 0: its recipe)")
     ap.add_argument("--student-states", help="also collect this student's Jacobi trajectories on the same "
                                              "observations; its intermediate states join L_C's (not the seed's)")
     ap.add_argument("--seed", type=int, default=0)
@@ -365,7 +386,7 @@ def main(argv=None):
                             state_path=state_path,
                             save_every=a.save_every, resume=a.resume, target=a.target,
                             init_path=teacher_folder(a.suite, a.init) if a.init else None,
-                            device=device, amp_dtype=amp_dtype)
+                            device=device, amp_dtype=amp_dtype, fused_share=a.fused_share)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
     return 0
 

@@ -3,7 +3,9 @@
     python scripts/pick_frontier.py RUN [RUN ...] --reference ar@teacher [--margin 3] [--json F]
 
 Several runs of the same episodes pool their candidates; each method's speedup is over its own run's reference
-(tok/s are comparable within a run only), its paired difference against its own run's reference episodes.
+(tok/s are comparable within a run only), its paired difference against its own run's reference episodes. A method
+in several runs must have the same outcomes in each (decoding is deterministic) and counts once, with the first
+listed run's speedup.
 
 Exact: a Jacobi-family decoder run to convergence (jacobi, jacobi_commit, any init) on the reference's own model:
 its output is the reference's greedy AR output, so its success is AR's by construction (checked here: every episode's
@@ -55,6 +57,12 @@ def candidates(run: Path, reference: str) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _outcomes(run: Path, method: str) -> pd.DataFrame:
+    eps = pd.read_parquet(run / "episodes.parquet")
+    eps = eps[eps["method"] == method]
+    return eps.set_index(["task", "episode"])[["success", "steps"]].sort_index()
+
+
 def _figures(r) -> dict:
     return {"speedup": r.speedup, "speedup_decode": r.speedup_decode, "tok_s": r.tok_s_mean,
             "tok_s_decode": r.tok_s_decode_mean, "action_hz": r.hz, "ceiling_share": r.ceiling_share,
@@ -92,9 +100,18 @@ def pick(runs: list[Path], reference: str, margin: float, tie: float = 0.05) -> 
     allrows = pd.concat([candidates(r, reference) for r in runs], ignore_index=True)
     cand = allrows[~allrows["reference"]]
     dup = cand["method"].duplicated()
-    if dup.any():
-        raise SystemExit(f"error: {sorted(set(cand['method'][dup]))} appear in more than one run; valid: each "
-                         "method in one run")
+    for method in sorted(set(cand["method"][dup])):
+        # the same method on the same episodes is deterministic: measured twice, it must have the same outcomes;
+        # it is then one candidate, with the first run's speedup (its rows stay in the markdown table)
+        runs_of = list(cand.loc[cand["method"] == method, "run"])
+        first = _outcomes(Path(runs_of[0]), method)
+        for other in runs_of[1:]:
+            again = _outcomes(Path(other), method)
+            both = first.index.intersection(again.index)
+            if len(both) < len(first) or not first.loc[both].equals(again.loc[both]):
+                raise SystemExit(f"error: {method} is in {runs_of[0]} and {other} with other episodes or other "
+                                 "outcomes; valid: each method in one run, or the same episodes with the same outcomes")
+    cand = cand[~dup]
     cand = cand.sort_values("speedup", ascending=False)
     exact = cand[cand["exact"]]
     lossy = cand[~cand["exact"] & (cand["difference"] >= -margin)]

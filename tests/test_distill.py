@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from models.checkpoint import save_checkpoint
-from models.distill import (TrajectoryFileError, collect_trajectories, consistency_loss, load_trajectories,
-                            mean_jacobi_passes, mixed_labels, teacher_folder, train_student,
+from models.distill import (TrajectoryFileError, collect_trajectories, consistency_loss, fused_states,
+                            load_trajectories, mean_jacobi_passes, mixed_labels, teacher_folder, train_student,
                             with_student_states)
 from models.synthetic import random_model, random_prefix
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
@@ -100,6 +100,44 @@ def test_tiny_distillation_lowers_jacobi_iterations(teacher, tmp_path, target):
                     {"kind": "student", "teacher": str(tmp_path / "another_teacher")})
     with pytest.raises(ValueError, match="not from"):
         train_student(path, tmp_path / "x", init_path=tmp_path / "foreign", **kw)
+
+
+def test_fused_states_redraw_token_0_of_the_first_row_only():
+    g = torch.Generator().manual_seed(0)
+    states, first = torch.randint(0, 256, (64, 6)), torch.randint(0, 256, (64, 6))
+    all_fused = fused_states(states, first, 1.0, 256, g)
+    assert torch.equal(all_fused[:, 1:], first[:, 1:])              # the random guess's other tokens kept
+    assert (all_fused[:, 0] != first[:, 0]).sum() > 55              # token 0 redrawn (equal by chance ~1/256)
+    assert torch.equal(fused_states(states, first, 0.0, 256, g), states)
+    half = fused_states(states, first, 0.5, 256, g)
+    from_first = (half[:, 1:] == first[:, 1:]).all(1)
+    assert torch.equal(half[~from_first], states[~from_first]) and 16 < int(from_first.sum()) < 48
+
+
+def test_fused_share_trains_the_one_forward_pass(teacher, tmp_path):
+    """Token 1 is where one_forward's pass differs from Jacobi's first (it reads a guessed token 0): a student trained
+    with every L_C state a whole random guess gets it right after the single pass far more often than the seed's
+    recipe does, on the same data, steps and seed (tiny model: 0.16 -> 0.76 of samples)."""
+    from decoders.one_forward import decode_one_forward, prefill_one_forward
+    from models.checkpoint import load_checkpoint
+    from models.distill import _prefix_batch
+    path, m, tok = teacher
+    data = synthetic_data(m.cfg, 96)
+    gt = torch.as_tensor(tok.encode(data["actions"]).reshape(96, -1))
+    idx = np.arange(96)
+    traj = load_trajectories(collect_trajectories(m, tok, data, gt, idx, tmp_path / "traj.h5", batch=32))
+    kw = dict(data=data, traj=traj, val_idx=idx, steps=150, batch=32, lr=3e-3, w=1.0, labels="teacher",
+              consistency=True, delta_q=0.9, seed=0, record_extra={})
+    agree = {}
+    for share in (0.0, 1.0):
+        rec = train_student(path, tmp_path / f"s{share}", fused_share=share, **kw)
+        assert rec["fused_share"] == share
+        student = load_checkpoint(tmp_path / f"s{share}")[0].eval()
+        with torch.no_grad():
+            pre = _prefix_batch(data, idx)
+            out = decode_one_forward(student, prefill_one_forward(student, pre, seed=3), m.tokens_per_chunk)
+        agree[share] = float((out.tokens[:, 1] == torch.as_tensor(traj["fixed_point"])[:, 1]).float().mean())
+    assert agree[1.0] > agree[0.0] + 0.3, agree
 
 
 def test_trajectory_file_errors_and_resume(teacher, tmp_path):

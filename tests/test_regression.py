@@ -55,5 +55,10 @@ def test_orderings_the_seed_claims(figures):
         assert now["relaxed(tau=2)@student"]["iterations_mean"] <= now["consistency"]["iterations_mean"]
         # the consistency student is nearly a one-pass decoder: one pass agrees with AR better than the teacher's
         assert now["ceed(sigma=1)"]["agreement_ar"] > now["early_exit(sigma=1)"]["agreement_ar"]
+    if "one_forward(sigma=1)@student_fused" in now:
+        # trained for the fused pass (token 0 guessed too): its one pass agrees with AR better than the seed student's
+        assert (now["one_forward(sigma=1)@student_fused"]["agreement_ar"]
+                > now["one_forward(sigma=1)@student"]["agreement_ar"])
+    if "consistency" in now:
         for label in ("ceed(sigma=16)", "ceed(sigma=8)", "ceed(sigma=2)", "ceed(sigma=1)"):
             assert now[label]["iteration_speedup"] >= base[label]["iteration_speedup"] - TOL
