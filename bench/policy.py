@@ -55,6 +55,8 @@ class TokenPolicy:
         self.name = name or decoder
         self.needs_image = bool(model.cfg.image_size)
         c = model.cfg
+        # the frames the model was trained on: the runner builds this policy's environments to render them
+        self.env_kwargs = {"image_size": c.image_size} if c.image_size else {}
         self.keys = [k for k, on in (("state", c.state_dim), ("objects", c.object_slots),
                                      ("proprio", c.proprio_dim), ("image", c.image_size)) if on]
         # (key, width to zero-pad to as in training (models/data.py) or 0, numpy dtype): worked out once, not per call

@@ -18,7 +18,7 @@ from pathlib import Path
 from .methods import checkpoint_path
 
 WARMUP_CALLS = 3
-_W: dict = {}      # per-worker state: config, envs by task, policies by method (built once per worker)
+_W: dict = {}      # per-worker state: config, envs by (task, env kwargs), policies by method (built once per worker)
 
 
 def init_worker(cfg: dict) -> None:
@@ -64,14 +64,23 @@ def _policy(mi: int):
     return _W["policies"][mi]
 
 
+def _env_kwargs(policy) -> dict:
+    """What the policy needs its environments built with (a camera policy: its frame size), {} for the defaults."""
+    return dict(getattr(policy, "env_kwargs", None) or {})
+
+
+def _make_env(task, kwargs: dict):
+    return task.make_env(**kwargs) if kwargs else task.make_env()
+
+
 def _slots(mi: int, task_name: str, b: int) -> list[tuple]:
     """b (environment, policy) pairs for lockstep rollouts: one environment instance and one per-episode policy
     state per slot; token policies share one model (TokenPolicy.spawn), the others are cheap to build again."""
     base = _policy(mi)
     envs = _W["slot_envs"] = _W.get("slot_envs", {})
-    task = _W["suite"].task(task_name)
-    have = envs.setdefault(task_name, [])
-    have += [task.make_env() for _ in range(b - len(have))]
+    task, kw = _W["suite"].task(task_name), _env_kwargs(base)
+    have = envs.setdefault((task_name, tuple(sorted(kw.items()))), [])
+    have += [_make_env(task, kw) for _ in range(b - len(have))]
     pols = _W["slots"].setdefault(mi, [base])
     while len(pols) < b:
         pols.append(base.spawn() if hasattr(base, "spawn") else build_policy(
@@ -89,9 +98,12 @@ def run_unit(unit: tuple[int, str, tuple[int, ...]]):
     b = min(cfg.get("batch_envs", 1), len(episodes))
     warm = 0 if mi in _W["warm"] or method.policy != "token" else WARMUP_CALLS
     if b == 1:
-        if task_name not in _W["envs"]:
-            _W["envs"][task_name] = task.make_env()
-        env, policy = _W["envs"][task_name], _policy(mi)
+        policy = _policy(mi)
+        kw = _env_kwargs(policy)
+        key = (task_name, tuple(sorted(kw.items())))       # methods with other frame sizes get their own env
+        if key not in _W["envs"]:
+            _W["envs"][key] = _make_env(task, kw)
+        env = _W["envs"][key]
         for e in episodes:
             seed = suite.seed(task_name, "eval", e)
             ep, decs = run_episode(env, policy, task, seed, _trace(mi, task, e, seed, policy), warmup_calls=warm)

@@ -57,6 +57,18 @@ def pad_features(x: np.ndarray, width: int) -> np.ndarray:
     return np.concatenate([x, np.zeros((*x.shape[:-1], width - x.shape[-1]), dtype=x.dtype)], -1)
 
 
+def random_shift(images: np.ndarray, pad: int, g) -> np.ndarray:
+    """DrQ's random-shift augmentation: (B, H, W, 3) uint8 frames, each padded by `pad` pixels (edge replicated) and
+    cropped back to H x W at an offset drawn from the torch generator `g`, so a policy learned from few
+    demonstrations cannot key on exact pixel positions. pad 0 returns the frames unchanged."""
+    if pad <= 0:
+        return images
+    B, H, W = images.shape[:3]
+    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    off = torch.randint(0, 2 * pad + 1, (B, 2), generator=g).numpy()
+    return np.stack([padded[i, y:y + H, x:x + W] for i, (y, x) in enumerate(off)])
+
+
 def to_prefix(batch: dict, device="cpu") -> dict[str, torch.Tensor]:
     """Numpy arrays of one batch -> the model's prefix dict (only the keys it knows)."""
     pre = {"instruction": torch.as_tensor(batch["instruction"], device=device)}

@@ -16,10 +16,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from suites.cli import Parser, command, int_at_least, number_in, refusing
+from suites.cli import Parser, Refused, command, int_at_least, number_in, refusing
 
 from .checkpoint import save_checkpoint
-from .data import action_tokens, build_samples, to_prefix
+from .data import action_tokens, build_samples, random_shift, to_prefix
 from .device import add_device_args, check_device
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 from .transformer import ModelConfig, TokenModel
@@ -61,7 +61,7 @@ HF_OBS = ("state", "proprio")               # the perception the HF wrapper's pr
 
 
 def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
-               state_encoder="chunk", arch: str = "ours"):
+               state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear"):
     a = samples["actions"]
     if arch != "ours":
         return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
@@ -73,7 +73,8 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       prev_action="prev_action" in obs_keys,
                       object_slots=samples["objects"].shape[1] if "objects" in obs_keys else 0,
                       object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
-                      image_size=samples["image"].shape[1] if "image" in obs_keys else 0)
+                      image_size=samples["image"].shape[1] if "image" in obs_keys else 0,
+                      image_encoder=image_encoder)
     return _normalised(TokenModel(cfg), samples, obs_keys)
 
 
@@ -152,6 +153,10 @@ def main(argv=None):
                     help="share of training samples whose prev_action input is zeroed (default 0)")
     ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
                     help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
+    ap.add_argument("--image-encoder", choices=("linear", "conv"),
+                    help="camera tokens: a linear map of each 8x8 patch (default) or a small CNN of stride 8")
+    ap.add_argument("--aug-shift", type=int_at_least(0),
+                    help="random-shift augmentation of training frames: pad by N pixels and crop back (default 0)")
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
                                    "normalisation (e.g. to continue on more demonstrations); the model config must match")
     ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
@@ -200,6 +205,12 @@ def main(argv=None):
         d["state_encoder"] = a.state_encoder
     with refusing():
         check_hf_obs(a.arch, d["obs_keys"])
+    for k in ("image_encoder", "aug_shift"):          # in the record only when set, so older states still resume
+        if getattr(a, k) is not None:
+            if "image" not in d["obs_keys"]:
+                raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
+                              f"{','.join(d['obs_keys'])})", "--obs with image")
+            d[k] = getattr(a, k)
     if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
     if a.threads:
@@ -225,7 +236,7 @@ def main(argv=None):
     try:
         model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
-                           arch=a.arch)
+                           arch=a.arch, image_encoder=d.get("image_encoder", "linear"))
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     init_record = None
@@ -272,6 +283,8 @@ def main(argv=None):
             # episode-start action and stalls (measured on the LIBERO-Long-like object-state teacher)
             drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
             batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
+        if d.get("aug_shift"):
+            batch["image"] = random_shift(batch["image"], d["aug_shift"], g)
         tb = tokens[b].to(device)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
             logits = model.forward_train(to_prefix(batch, device), tb)

@@ -50,6 +50,9 @@ class ModelConfig:
     object_kinds: int = 64
     image_size: int = 0            # square RGB camera image; 0 = no camera
     patch: int = 8
+    # linear: one projection of each patch x patch patch (a ViT's stem); conv: a small CNN of stride `patch` whose
+    # feature map gives the same tokens, one per patch (robomimic's image encoders are convolutional)
+    image_encoder: str = "linear"
     proprio_dim: int = 0
     # the action executed just before this chunk joins the proprio token: a scripted expert's phase (waiting for the
     # gripper, which way it was turning) is not in the current observation, but it is in what the robot just did
@@ -164,6 +167,30 @@ class Block(nn.Module):
         return x, last_attn
 
 
+IMAGE_ENCODERS = ("linear", "conv")
+
+
+class ConvStem(nn.Module):
+    """(B, 3, H, W) in [-1, 1] -> (B, (H/stride)^2, d) tokens, row-major over the feature map, as the linear patches
+    are: 3x3 convolutions of stride 2 (32, 64, then d channels, log2(stride) of them) and a 1x1 projection, so each
+    token sees its patch and a ring around it, and the tokens keep their place in the image for pruning."""
+
+    def __init__(self, stride: int, d: int):
+        super().__init__()
+        n = int(math.log2(stride))
+        if 2 ** n != stride or n < 1:
+            raise ValueError(f"the conv image encoder needs a patch that is a power of 2 (2, 4, 8, 16), not {stride}")
+        widths = [3] + [min(32 * 2 ** i, d) for i in range(n)]
+        layers = []
+        for a, b in zip(widths[:-1], widths[1:]):
+            layers += [nn.Conv2d(a, b, 3, stride=2, padding=1), nn.GELU()]
+        self.convs = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(widths[-1], d, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.convs(x)).flatten(2).transpose(1, 2)
+
+
 class TokenModel(nn.Module):
     """Implements the contract: prefill / forward / truncate / select, vocab_size, tokens_per_chunk."""
 
@@ -196,7 +223,14 @@ class TokenModel(nn.Module):
             self.register_buffer("objects_mean", torch.zeros(cfg.object_cols))
             self.register_buffer("objects_std", torch.ones(cfg.object_cols))
         if cfg.image_size:
-            self.patch_in = nn.Linear(3 * cfg.patch * cfg.patch, d)
+            if cfg.image_encoder not in IMAGE_ENCODERS:
+                raise ValueError(f"unknown image_encoder {cfg.image_encoder!r}; valid: {', '.join(IMAGE_ENCODERS)}")
+            if cfg.image_size % cfg.patch:
+                raise ValueError(f"image_size {cfg.image_size} is not a multiple of patch {cfg.patch}")
+            if cfg.image_encoder == "linear":
+                self.patch_in = nn.Linear(3 * cfg.patch * cfg.patch, d)
+            else:
+                self.image_conv = ConvStem(cfg.patch, d)
         if cfg.prev_action and not cfg.proprio_dim:
             raise ValueError("prev_action joins the proprio token; the model needs proprio_dim > 0")
         if cfg.proprio_dim:
@@ -370,8 +404,11 @@ class TokenModel(nn.Module):
             if img.shape[1:3] != (c.image_size, c.image_size):
                 raise ValueError(f"image is {tuple(img.shape[1:3])}, model expects {c.image_size}x{c.image_size}")
             x = img.to(dt) / 127.5 - 1.0
-            x = x.view(B, c.image_size // p, p, c.image_size // p, p, 3).permute(0, 1, 3, 2, 4, 5)
-            parts.append(self.patch_in(x.reshape(B, -1, p * p * 3)))
+            if c.image_encoder == "conv":
+                parts.append(self.image_conv(x.permute(0, 3, 1, 2)))
+            else:
+                x = x.view(B, c.image_size // p, p, c.image_size // p, p, 3).permute(0, 1, 3, 2, 4, 5)
+                parts.append(self.patch_in(x.reshape(B, -1, p * p * 3)))
         if c.proprio_dim:
             pr = (prefix["proprio"].to(dt) - self.proprio_mean) / self.proprio_std
             if c.prev_action:                                   # actions are already in [-1, 1]: not normalised

@@ -15,6 +15,8 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+# The camera frames' side when nobody asks for another (collection, evaluation, a model's image_size records its own)
+DEFAULT_IMAGE_SIZE = 64
 # Evaluation and demonstration seeds live in disjoint ranges, so no demonstration episode is ever evaluated.
 SPLIT_OFFSETS = {"eval": 0, "demo": 1_000_000}
 

@@ -37,6 +37,7 @@ import h5py
 import numpy as np
 
 from . import get_suite
+from .base import DEFAULT_IMAGE_SIZE
 from .cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
 
 
@@ -123,7 +124,8 @@ def _write_stats(f: h5py.File, stats: dict) -> None:
     ds[:] = b
 
 
-def check_resumable(out: Path, suite, post_success_steps: int, noise=None, images: bool = True) -> None:
+def check_resumable(out: Path, suite, post_success_steps: int, noise=None, images: bool = True,
+                    image_size: int | None = None) -> None:
     """An existing output file is resumed only if it is a collection of this suite made the same way; read-only,
     so a refusal leaves it as it was."""
     if not h5py.is_hdf5(out):
@@ -146,15 +148,19 @@ def check_resumable(out: Path, suite, post_success_steps: int, noise=None, image
         if old_images != images:
             raise ValueError(f"{out} was collected {'with' if old_images else 'without'} camera images; valid: "
                              f"{'no --no-images' if old_images else '--no-images'} to resume, or another --out")
+        old_size = int(data.attrs.get("image_size", DEFAULT_IMAGE_SIZE))
+        if images and old_size != (image_size or DEFAULT_IMAGE_SIZE):
+            raise ValueError(f"{out} holds {old_size} px frames; valid: --image-size {old_size} to resume, or "
+                             "another --out")
 
 
 def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
-                 images: bool = True) -> h5py.File:
+                 images: bool = True, image_size: int | None = None) -> h5py.File:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and overwrite:
         out.unlink()
     if out.exists():
-        check_resumable(out, suite, post_success_steps, noise, images)
+        check_resumable(out, suite, post_success_steps, noise, images, image_size)
         f = h5py.File(out, "a")
         data = f["data"]
         for name in demo_names(data):   # drop demos whose writing was interrupted
@@ -173,6 +179,8 @@ def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, nois
     data.attrs["post_success_steps"] = post_success_steps
     data.attrs["action_noise"] = json.dumps(None if noise is None else list(noise))   # DART std per action dim
     data.attrs["images"] = images       # False: --no-images, low-dim observations only
+    if images and suite.has_image:
+        data.attrs["image_size"] = image_size or DEFAULT_IMAGE_SIZE
     data.attrs["total"] = 0
     _write_stats(f, {})
     return f
@@ -237,19 +245,22 @@ def format_table(summary: dict) -> str:
 def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 50,
             out_path: str | os.PathLike | None = None, seed_offset: int = 0, max_attempts_factor: float = 3.0,
             post_success_steps: int = 0, overwrite: bool = False, progress: bool = True,
-            noise: Iterable[float] | None = None, images: bool = True) -> dict[str, Any]:
+            noise: Iterable[float] | None = None, images: bool = True,
+            image_size: int | None = None) -> dict[str, Any]:
     """Collect up to n_demos successful expert demos per task; returns the per-task expert summary
     ({task: {attempts, successes, rate, mean_steps, failed_seeds}}) and writes it to stats_path(out_path).
     `noise`: per-action-dimension std of DART noise injection (see _run_episode), or None.
     `images=False` builds the envs without a camera (about twice as fast on robosuite: no frame rendered per step),
-    for policies on object state; the file records it and resumes only the same way."""
+    for policies on object state; the file records it and resumes only the same way. `image_size`: the camera
+    frames' side in pixels (default the suite's 64), recorded in the file as well."""
     from tqdm import tqdm
 
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
-    suite, task_names, noise = check_collect(suite_name, tasks, out, overwrite, post_success_steps, noise, images)
+    suite, task_names, noise = check_collect(suite_name, tasks, out, overwrite, post_success_steps, noise, images,
+                                             image_size)
     max_attempts = int(np.ceil(max_attempts_factor * n_demos))
 
-    f = open_output(out, suite, overwrite, post_success_steps, noise, images)
+    f = open_output(out, suite, overwrite, post_success_steps, noise, images, image_size)
     try:
         data = f["data"]
         stats = _read_stats(f)
@@ -268,7 +279,9 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
             s = stats.setdefault(tname, _new_stats(seed_offset))
             if have[tname] >= n_demos or s["attempts"] >= max_attempts:
                 continue
-            env, expert = (task.make_env() if images else task.make_env(use_image=False)), task.make_expert()
+            env = (task.make_env(use_image=False) if not images else
+                   task.make_env(image_size=image_size) if image_size else task.make_env())
+            expert = task.make_expert()
             try:
                 while have[tname] < n_demos and s["attempts"] < max_attempts:
                     episode = s["next_episode"]
@@ -307,7 +320,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
 
 
 def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_success_steps: int, noise=None,
-                  images: bool = True):
+                  images: bool = True, image_size: int | None = None):
     """Everything `collect` checks before it writes: -> (suite, task names, noise as floats or None)."""
     suite = get_suite(suite_name)
     if noise is not None:
@@ -317,6 +330,12 @@ def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_succe
                              "(one per action dimension)")
     if not images and not suite.has_image:
         raise ValueError(f"suite {suite_name!r} has no camera images; valid: no --no-images")
+    if image_size is not None and (not suite.has_image or not images):
+        raise ValueError(f"--image-size {image_size}: this collection renders no camera "
+                         f"({'--no-images' if suite.has_image else f'suite {suite_name!r} has none'}); valid: "
+                         "--image-size only with the camera of a suite that has one")
+    if image_size is not None and (image_size < 8 or image_size % 8):
+        raise ValueError(f"--image-size {image_size}; valid: a multiple of 8 pixels (the models' patch), e.g. 64 or 128")
     task_names = [suite.task(t).name for t in tasks] if tasks else list(suite.tasks)   # aliases too
     for t in task_names:
         suite.task(t)                       # KeyError listing valid names before any work
@@ -324,7 +343,7 @@ def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_succe
         raise ValueError(f"tasks {','.join(task_names)} name a task twice; valid: each task once")
     output_path("--out", out, kind="file")
     if out.exists() and not overwrite:
-        check_resumable(out, suite, post_success_steps, noise, images)
+        check_resumable(out, suite, post_success_steps, noise, images, image_size)
     return suite, task_names, noise
 
 
@@ -416,6 +435,8 @@ def main(argv: list[str] | None = None) -> int:
                                    "executed action only (the demo records the expert's action)")
     p.add_argument("--no-images", action="store_true",
                    help="no camera observations (object-state policies; roughly halves robosuite collection time)")
+    p.add_argument("--image-size", type=int_at_least(8),
+                   help=f"camera frames' side in pixels (default {DEFAULT_IMAGE_SIZE}; recorded in the file)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -425,13 +446,14 @@ def main(argv: list[str] | None = None) -> int:
     tasks = [t.strip() for t in a.tasks.split(",") if t.strip()] or None
     out = a.out or f"data/{a.suite}_demos.hdf5"
     with refusing():                    # before the output file is created or opened for writing
-        check_collect(a.suite, tasks, Path(out), a.overwrite, a.post_success_steps, noise, not a.no_images)
+        check_collect(a.suite, tasks, Path(out), a.overwrite, a.post_success_steps, noise, not a.no_images,
+                      a.image_size)
     import time
     t0 = time.time()
     summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,
                       max_attempts_factor=a.max_attempts_factor, post_success_steps=a.post_success_steps,
                       overwrite=a.overwrite, progress=not a.no_progress, noise=noise,
-                      images=not a.no_images)
+                      images=not a.no_images, image_size=a.image_size)
     print(format_table(summary))
     print(f"wrote {out} and {stats_path(out)} in {time.time() - t0:.1f} s")
     short = [t for t, s in summary.items() if s["successes"] < a.demos]

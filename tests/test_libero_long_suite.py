@@ -383,3 +383,45 @@ def test_robosuite_import_chatter_is_dropped_but_real_warnings_pass():
     for chatter in ("macro file", "robosuite_models", "mink"):
         assert chatter not in err, err
     assert "a real warning" in err
+
+
+def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
+    """issue 27's groundwork end to end: frames collected at --image-size, a conv-encoder camera policy trained with
+    random shifts, and the policy asking the runner for environments that render its frame size."""
+    import h5py
+    import json
+    from bench.policy import TokenPolicy
+    from bench.worker import _env_kwargs, _make_env
+    from models import train
+    from models.checkpoint import load_checkpoint
+    from suites import get_suite
+    from suites.collect import collect, load_demos
+    name, out = "put_cube_in_drawer_and_close", tmp_path / "cam.hdf5"
+    assert collect("libero_long", [name], 1, out, progress=False, image_size=32)[name]["successes"] == 1
+    assert load_demos(out)[0]["obs"]["image"].shape[1:] == (32, 32, 3)
+    with h5py.File(out, "r") as f:
+        assert f["data"].attrs["image_size"] == 32
+    with pytest.raises(ValueError, match="holds 32 px frames; valid: --image-size 32"):
+        collect("libero_long", [name], 2, out, progress=False, image_size=64)
+    with pytest.raises(ValueError, match="renders no camera"):
+        collect("libero_long", [name], 1, tmp_path / "x.hdf5", progress=False, images=False, image_size=32)
+    ck = tmp_path / "cam"
+    train.main(["--suite", "libero_long", "--data", str(out), "--out", str(ck), "--d-model", "32", "--layers", "1",
+                "--heads", "2", "--batch", "8", "--steps", "3", "--eval-every", "3", "--save-every", "0",
+                "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2"])
+    cfg = json.loads((ck / "config.json").read_text())
+    assert (cfg["model"]["image_size"], cfg["model"]["image_encoder"]) == (32, "conv")
+    assert cfg["record"]["hyper"]["aug_shift"] == 2
+    model, atok, itok, _ = load_checkpoint(ck)
+    policy = TokenPolicy(model, atok, itok, "jacobi")
+    task = get_suite("libero_long").task(name)
+    env = _make_env(task, _env_kwargs(policy))
+    try:
+        obs, _ = env.reset(seed=0)
+        policy.reset(task)
+        assert obs["image"].shape == (32, 32, 3) and policy.act(obs).shape[-1] == 7
+    finally:
+        env.close()
+    assert train.main(["--suite", "libero_long", "--config", "objects", "--data", str(out), "--out",
+                       str(tmp_path / "y"), "--aug-shift", "2"]) == 2
+    assert "--aug-shift needs the camera" in capsys.readouterr().err

@@ -18,6 +18,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from ..base import DEFAULT_IMAGE_SIZE
 from .predicates import evaluate
 from .scene import LongHorizonScene
 from .tasks import KINDS, MAX_ITEMS
@@ -110,7 +111,7 @@ class LazyImageObs(dict):
 class LiberoLongEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, spec, image_size: int = 64, camera: str = "agentview", render_every_step: bool = False,
+    def __init__(self, spec, image_size: int = DEFAULT_IMAGE_SIZE, camera: str = "agentview", render_every_step: bool = False,
                  full_mesh: bool = False, use_image: bool = True, seed_fn=None):
         self.spec_ = spec
         self._seed_fn = seed_fn
