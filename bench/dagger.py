@@ -176,7 +176,7 @@ def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
             task = str(g.attrs["task"])
             ex = experts.setdefault(task, suite.task(task).make_expert())
             ex.reset()
-            obs = {k: g["obs"][k][()] for k in g["obs"].keys() if k != "image"}
+            obs = {k: g["obs"][k][()] for k in g["obs"].keys() if k not in ("image", "wrist_image")}
             old = g["actions"][()]
             new = np.stack([np.asarray(ex.act({k: v[t] for k, v in obs.items()}), np.float32)
                             for t in range(len(old))])

@@ -15,7 +15,7 @@ import torch
 
 from bench.metrics import action_l1, agreement, decode_metrics
 from decoders import get_decoder
-from models.data import pad_features, tokens_to_actions
+from models.data import IMAGE_KEYS, pad_features, tokens_to_actions
 from models.device import model_device, sync
 
 
@@ -56,12 +56,14 @@ class TokenPolicy:
         self.needs_image = bool(model.cfg.image_size)
         c = model.cfg
         # the frames the model was trained on: the runner builds this policy's environments to render them
-        self.env_kwargs = {"image_size": c.image_size} if c.image_size else {}
-        self.keys = [k for k, on in (("state", c.state_dim), ("objects", c.object_slots),
-                                     ("proprio", c.proprio_dim), ("image", c.image_size)) if on]
+        wrist = getattr(c, "wrist_size", 0)
+        self.env_kwargs = {**({"image_size": c.image_size} if c.image_size else {}),
+                           **({"wrist": True} if wrist else {})}
+        self.keys = [k for k, on in (("state", c.state_dim), ("objects", c.object_slots), ("proprio", c.proprio_dim),
+                                     ("image", c.image_size), ("wrist_image", wrist)) if on]
         # (key, width to zero-pad to as in training (models/data.py) or 0, numpy dtype): worked out once, not per call
         self._inputs = [(k, {"state": c.state_dim, "proprio": c.proprio_dim}.get(k, 0),
-                         np.uint8 if k == "image" else np.float32) for k in self.keys]
+                         np.uint8 if k in IMAGE_KEYS else np.float32) for k in self.keys]
         self.device = model_device(model)
         self.instruction_cache = instruction_cache and hasattr(model, "encode_instruction")
         self._seeded = "seed" in self.options

@@ -55,6 +55,8 @@ class EpisodeTrace:
         r.log("world/eef", rr.Points3D(self.path[-1][None], radii=0.01))
         if "image" in obs:
             r.log("camera", rr.Image(obs["image"]))
+        if "wrist_image" in obs:
+            r.log("wrist_camera", rr.Image(obs["wrist_image"]))
 
     def decode(self, t: int, rec: dict) -> None:
         r = self.rec

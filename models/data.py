@@ -7,7 +7,8 @@ import torch
 
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 
-PREFIX_KEYS = ("state", "objects", "proprio", "image", "prev_action")
+PREFIX_KEYS = ("state", "objects", "proprio", "image", "wrist_image", "prev_action")
+IMAGE_KEYS = ("image", "wrist_image")      # uint8 frames, kept as bytes until the model normalises them
 
 
 def chunk_actions(actions: np.ndarray, chunk: int) -> np.ndarray:
@@ -75,7 +76,7 @@ def to_prefix(batch: dict, device="cpu") -> dict[str, torch.Tensor]:
     for k in PREFIX_KEYS:
         if k in batch:
             v = torch.as_tensor(np.asarray(batch[k]), device=device)
-            pre[k] = v if k == "image" else v.float()
+            pre[k] = v if k in IMAGE_KEYS else v.float()
     return pre
 
 

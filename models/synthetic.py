@@ -41,6 +41,9 @@ def random_prefix(cfg: ModelConfig, batch: int, seed: int = 0) -> dict[str, torc
     if cfg.image_size:
         pre["image"] = torch.randint(0, 256, (batch, cfg.image_size, cfg.image_size, 3), generator=g,
                                      dtype=torch.uint8)
+    if cfg.wrist_size:
+        pre["wrist_image"] = torch.randint(0, 256, (batch, cfg.wrist_size, cfg.wrist_size, 3), generator=g,
+                                           dtype=torch.uint8)
     if cfg.proprio_dim:
         pre["proprio"] = torch.randn(batch, cfg.proprio_dim, generator=g)
     if cfg.prev_action:

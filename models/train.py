@@ -19,7 +19,7 @@ from tqdm import tqdm
 from suites.cli import Parser, Refused, command, int_at_least, number_in, refusing
 
 from .checkpoint import save_checkpoint
-from .data import action_tokens, build_samples, random_shift, to_prefix
+from .data import IMAGE_KEYS, action_tokens, build_samples, random_shift, to_prefix
 from .device import add_device_args, check_device
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 from .transformer import ModelConfig, TokenModel
@@ -74,6 +74,7 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       object_slots=samples["objects"].shape[1] if "objects" in obs_keys else 0,
                       object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0,
+                      wrist_size=samples["wrist_image"].shape[1] if "wrist_image" in obs_keys else 0,
                       image_encoder=image_encoder)
     return _normalised(TokenModel(cfg), samples, obs_keys)
 
@@ -284,7 +285,9 @@ def main(argv=None):
             drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
             batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
         if d.get("aug_shift"):
-            batch["image"] = random_shift(batch["image"], d["aug_shift"], g)
+            for k in IMAGE_KEYS:
+                if k in batch:
+                    batch[k] = random_shift(batch[k], d["aug_shift"], g)
         tb = tokens[b].to(device)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
             logits = model.forward_train(to_prefix(batch, device), tb)

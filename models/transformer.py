@@ -53,6 +53,7 @@ class ModelConfig:
     # linear: one projection of each patch x patch patch (a ViT's stem); conv: a small CNN of stride `patch` whose
     # feature map gives the same tokens, one per patch (robomimic's image encoders are convolutional)
     image_encoder: str = "linear"
+    wrist_size: int = 0            # a second square camera (obs "wrist_image"), its tokens after the first's; 0 = none
     proprio_dim: int = 0
     # the action executed just before this chunk joins the proprio token: a scripted expert's phase (waiting for the
     # gripper, which way it was turning) is not in the current observation, but it is in what the robot just did
@@ -71,7 +72,7 @@ class ModelConfig:
 
     @property
     def n_image_tokens(self) -> int:
-        return (self.image_size // self.patch) ** 2 if self.image_size else 0
+        return sum((s // self.patch) ** 2 for s in (self.image_size, self.wrist_size) if s)
 
     @property
     def perception(self) -> slice:
@@ -222,15 +223,20 @@ class TokenModel(nn.Module):
             self.object_slot = nn.Parameter(torch.zeros(cfg.object_slots, d))
             self.register_buffer("objects_mean", torch.zeros(cfg.object_cols))
             self.register_buffer("objects_std", torch.ones(cfg.object_cols))
-        if cfg.image_size:
+        if cfg.wrist_size and not cfg.image_size:
+            raise ValueError("wrist_size: the wrist camera comes beside the agent view; valid: image_size > 0 too")
+        for name, size in (("image", cfg.image_size), ("wrist", cfg.wrist_size)):
+            if not size:
+                continue
             if cfg.image_encoder not in IMAGE_ENCODERS:
                 raise ValueError(f"unknown image_encoder {cfg.image_encoder!r}; valid: {', '.join(IMAGE_ENCODERS)}")
-            if cfg.image_size % cfg.patch:
-                raise ValueError(f"image_size {cfg.image_size} is not a multiple of patch {cfg.patch}")
+            if size % cfg.patch:
+                raise ValueError(f"{name}_size {size} is not a multiple of patch {cfg.patch}")
+            # one encoder per camera (the views differ); the agent view's keeps its former name `patch_in`
             if cfg.image_encoder == "linear":
-                self.patch_in = nn.Linear(3 * cfg.patch * cfg.patch, d)
+                setattr(self, "patch_in" if name == "image" else "wrist_patch_in", nn.Linear(3 * cfg.patch ** 2, d))
             else:
-                self.image_conv = ConvStem(cfg.patch, d)
+                setattr(self, f"{name}_conv", ConvStem(cfg.patch, d))
         if cfg.prev_action and not cfg.proprio_dim:
             raise ValueError("prev_action joins the proprio token; the model needs proprio_dim > 0")
         if cfg.proprio_dim:
@@ -374,6 +380,17 @@ class TokenModel(nn.Module):
                        [torch.empty(shape, dtype=dtype, device=device) for _ in range(c.n_layers)],
                        [0] * c.n_layers)
 
+    def _camera_tokens(self, key: str, img: torch.Tensor, size: int, dt) -> torch.Tensor:
+        """(B, H, W, 3) uint8 frame -> (B, (size / patch)^2, d) tokens by that camera's encoder."""
+        c, B, p = self.cfg, img.shape[0], self.cfg.patch
+        if img.shape[1:3] != (size, size):
+            raise ValueError(f"{key} is {tuple(img.shape[1:3])}, model expects {size}x{size}")
+        x = img.to(dt) / 127.5 - 1.0
+        if c.image_encoder == "conv":
+            return getattr(self, "image_conv" if key == "image" else "wrist_conv")(x.permute(0, 3, 1, 2))
+        x = x.view(B, size // p, p, size // p, p, 3).permute(0, 1, 3, 2, 4, 5)
+        return (self.patch_in if key == "image" else self.wrist_patch_in)(x.reshape(B, -1, p * p * 3))
+
     def embed_prefix(self, prefix: dict, instruction: bool = True) -> torch.Tensor:
         """Input embeddings of the prefix; `instruction=False`: of the positions after the instruction only."""
         c, dt = self.cfg, self.pos_emb.weight.dtype
@@ -398,17 +415,9 @@ class TokenModel(nn.Module):
                 raise ValueError(f"object kind index outside 0..{c.object_kinds - 1}")
             x = (o[..., 1:] - self.objects_mean) / self.objects_std
             parts.append(self.object_in(x) + self.object_kind(kind) + self.object_slot)
-        if c.image_size:
-            img = prefix["image"]                                        # (B, H, W, 3) uint8
-            B, p = img.shape[0], c.patch
-            if img.shape[1:3] != (c.image_size, c.image_size):
-                raise ValueError(f"image is {tuple(img.shape[1:3])}, model expects {c.image_size}x{c.image_size}")
-            x = img.to(dt) / 127.5 - 1.0
-            if c.image_encoder == "conv":
-                parts.append(self.image_conv(x.permute(0, 3, 1, 2)))
-            else:
-                x = x.view(B, c.image_size // p, p, c.image_size // p, p, 3).permute(0, 1, 3, 2, 4, 5)
-                parts.append(self.patch_in(x.reshape(B, -1, p * p * 3)))
+        for key, size in (("image", c.image_size), ("wrist_image", c.wrist_size)):
+            if size:
+                parts.append(self._camera_tokens(key, prefix[key], size, dt))
         if c.proprio_dim:
             pr = (prefix["proprio"].to(dt) - self.proprio_mean) / self.proprio_std
             if c.prev_action:                                   # actions are already in [-1, 1]: not normalised

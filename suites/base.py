@@ -4,6 +4,7 @@ An environment is a gymnasium.Env whose observations are dicts of numpy arrays:
   "state"   float32 (D,)       privileged/low-dimensional state (Meta-World's 39-D vector; object poses in robosuite)
   "proprio" float32 (P,)       proprioception (end-effector position, gripper opening, ...)
   "image"   uint8  (H, W, 3)   optional agent-view RGB frame, only present when the task renders one
+  "wrist_image" uint8 (H, W, 3) optional hand-camera frame of the same size (LIBERO-Long-like, make_env(wrist=True))
   "eef_pos" float32 (3,)       end-effector position (for traces), always present
 and whose `info` after every step carries "success" (bool) and "subgoals" (int, sub-goals reached so far).
 """

@@ -125,7 +125,7 @@ def _write_stats(f: h5py.File, stats: dict) -> None:
 
 
 def check_resumable(out: Path, suite, post_success_steps: int, noise=None, images: bool = True,
-                    image_size: int | None = None) -> None:
+                    image_size: int | None = None, wrist: bool = False) -> None:
     """An existing output file is resumed only if it is a collection of this suite made the same way; read-only,
     so a refusal leaves it as it was."""
     if not h5py.is_hdf5(out):
@@ -152,15 +152,19 @@ def check_resumable(out: Path, suite, post_success_steps: int, noise=None, image
         if images and old_size != (image_size or DEFAULT_IMAGE_SIZE):
             raise ValueError(f"{out} holds {old_size} px frames; valid: --image-size {old_size} to resume, or "
                              "another --out")
+        old_wrist = bool(data.attrs.get("wrist", False))
+        if images and old_wrist != wrist:
+            raise ValueError(f"{out} was collected {'with' if old_wrist else 'without'} the wrist camera; valid: "
+                             f"{'--wrist' if old_wrist else 'no --wrist'} to resume, or another --out")
 
 
 def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
-                 images: bool = True, image_size: int | None = None) -> h5py.File:
+                 images: bool = True, image_size: int | None = None, wrist: bool = False) -> h5py.File:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and overwrite:
         out.unlink()
     if out.exists():
-        check_resumable(out, suite, post_success_steps, noise, images, image_size)
+        check_resumable(out, suite, post_success_steps, noise, images, image_size, wrist)
         f = h5py.File(out, "a")
         data = f["data"]
         for name in demo_names(data):   # drop demos whose writing was interrupted
@@ -181,6 +185,7 @@ def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, nois
     data.attrs["images"] = images       # False: --no-images, low-dim observations only
     if images and suite.has_image:
         data.attrs["image_size"] = image_size or DEFAULT_IMAGE_SIZE
+        data.attrs["wrist"] = wrist          # obs/wrist_image: the hand camera's frame, the same size
     data.attrs["total"] = 0
     _write_stats(f, {})
     return f
@@ -246,21 +251,22 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
             out_path: str | os.PathLike | None = None, seed_offset: int = 0, max_attempts_factor: float = 3.0,
             post_success_steps: int = 0, overwrite: bool = False, progress: bool = True,
             noise: Iterable[float] | None = None, images: bool = True,
-            image_size: int | None = None) -> dict[str, Any]:
+            image_size: int | None = None, wrist: bool = False) -> dict[str, Any]:
     """Collect up to n_demos successful expert demos per task; returns the per-task expert summary
     ({task: {attempts, successes, rate, mean_steps, failed_seeds}}) and writes it to stats_path(out_path).
     `noise`: per-action-dimension std of DART noise injection (see _run_episode), or None.
     `images=False` builds the envs without a camera (about twice as fast on robosuite: no frame rendered per step),
     for policies on object state; the file records it and resumes only the same way. `image_size`: the camera
-    frames' side in pixels (default the suite's 64), recorded in the file as well."""
+    frames' side in pixels (default the suite's 64), recorded in the file as well; `wrist`: also the hand
+    camera's frame (obs "wrist_image")."""
     from tqdm import tqdm
 
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
     suite, task_names, noise = check_collect(suite_name, tasks, out, overwrite, post_success_steps, noise, images,
-                                             image_size)
+                                             image_size, wrist)
     max_attempts = int(np.ceil(max_attempts_factor * n_demos))
 
-    f = open_output(out, suite, overwrite, post_success_steps, noise, images, image_size)
+    f = open_output(out, suite, overwrite, post_success_steps, noise, images, image_size, wrist)
     try:
         data = f["data"]
         stats = _read_stats(f)
@@ -279,8 +285,8 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
             s = stats.setdefault(tname, _new_stats(seed_offset))
             if have[tname] >= n_demos or s["attempts"] >= max_attempts:
                 continue
-            env = (task.make_env(use_image=False) if not images else
-                   task.make_env(image_size=image_size) if image_size else task.make_env())
+            cam = {k: v for k, v in (("image_size", image_size), ("wrist", wrist)) if v}
+            env = task.make_env(use_image=False) if not images else task.make_env(**cam)
             expert = task.make_expert()
             try:
                 while have[tname] < n_demos and s["attempts"] < max_attempts:
@@ -320,7 +326,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
 
 
 def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_success_steps: int, noise=None,
-                  images: bool = True, image_size: int | None = None):
+                  images: bool = True, image_size: int | None = None, wrist: bool = False):
     """Everything `collect` checks before it writes: -> (suite, task names, noise as floats or None)."""
     suite = get_suite(suite_name)
     if noise is not None:
@@ -330,10 +336,11 @@ def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_succe
                              "(one per action dimension)")
     if not images and not suite.has_image:
         raise ValueError(f"suite {suite_name!r} has no camera images; valid: no --no-images")
-    if image_size is not None and (not suite.has_image or not images):
-        raise ValueError(f"--image-size {image_size}: this collection renders no camera "
-                         f"({'--no-images' if suite.has_image else f'suite {suite_name!r} has none'}); valid: "
-                         "--image-size only with the camera of a suite that has one")
+    for flag, on in ((f"--image-size {image_size}", image_size is not None), ("--wrist", wrist)):
+        if on and (not suite.has_image or not images):
+            raise ValueError(f"{flag}: this collection renders no camera "
+                             f"({'--no-images' if suite.has_image else f'suite {suite_name!r} has none'}); valid: "
+                             f"{flag.split()[0]} only with the camera of a suite that has one")
     if image_size is not None and (image_size < 8 or image_size % 8):
         raise ValueError(f"--image-size {image_size}; valid: a multiple of 8 pixels (the models' patch), e.g. 64 or 128")
     task_names = [suite.task(t).name for t in tasks] if tasks else list(suite.tasks)   # aliases too
@@ -343,7 +350,7 @@ def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_succe
         raise ValueError(f"tasks {','.join(task_names)} name a task twice; valid: each task once")
     output_path("--out", out, kind="file")
     if out.exists() and not overwrite:
-        check_resumable(out, suite, post_success_steps, noise, images, image_size)
+        check_resumable(out, suite, post_success_steps, noise, images, image_size, wrist)
     return suite, task_names, noise
 
 
@@ -437,6 +444,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="no camera observations (object-state policies; roughly halves robosuite collection time)")
     p.add_argument("--image-size", type=int_at_least(8),
                    help=f"camera frames' side in pixels (default {DEFAULT_IMAGE_SIZE}; recorded in the file)")
+    p.add_argument("--wrist", action="store_true",
+                   help="also record the wrist camera's frame (obs wrist_image, the same size; recorded in the file)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -447,13 +456,13 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out or f"data/{a.suite}_demos.hdf5"
     with refusing():                    # before the output file is created or opened for writing
         check_collect(a.suite, tasks, Path(out), a.overwrite, a.post_success_steps, noise, not a.no_images,
-                      a.image_size)
+                      a.image_size, a.wrist)
     import time
     t0 = time.time()
     summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,
                       max_attempts_factor=a.max_attempts_factor, post_success_steps=a.post_success_steps,
                       overwrite=a.overwrite, progress=not a.no_progress, noise=noise,
-                      images=not a.no_images, image_size=a.image_size)
+                      images=not a.no_images, image_size=a.image_size, wrist=a.wrist)
     print(format_table(summary))
     print(f"wrote {out} and {stats_path(out)} in {time.time() - t0:.1f} s")
     short = [t for t, s in summary.items() if s["successes"] < a.demos]

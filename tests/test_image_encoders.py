@@ -35,11 +35,33 @@ def test_decoders_stay_exact_on_conv_image_tokens(seed):
     assert torch.equal(ja.tokens, ar.tokens) and torch.equal(fv.tokens, ar.tokens)
 
 
+@pytest.mark.parametrize("encoder", ["linear", "conv"])
+def test_wrist_camera_tokens_follow_the_agent_view_and_stay_exact(encoder):
+    m = random_model("tiny", 0.3, seed=1, dtype=torch.float64, image_size=16, wrist_size=8, patch=4,
+                     image_encoder=encoder)
+    assert m.cfg.n_image_tokens == 16 + 4
+    pre = random_prefix(m.cfg, 3, 0)
+    assert pre["wrist_image"].shape == (3, 8, 8, 3)
+    ar, _, _ = get_decoder("ar").run(m, pre)
+    ja, _, _ = get_decoder("jacobi").run(m, pre)
+    assert torch.equal(ja.tokens, ar.tokens)
+    other = dict(pre, wrist_image=255 - pre["wrist_image"])          # the wrist frame is read: outputs move
+    with torch.no_grad():
+        a, b = m.embed_prefix(pre), m.embed_prefix(other)
+    moved = (a - b).abs().amax(-1)[0] > 0
+    wrist = slice(m.cfg.instr_len + m.cfg.n_state_tokens + 16, m.cfg.perception.stop)
+    assert moved[wrist].all() and not moved[:wrist.start].any() and not moved[wrist.stop:].any()
+    with pytest.raises(ValueError, match="wrist_image is \\(4, 4\\), model expects 8x8"):
+        m.embed_prefix(dict(pre, wrist_image=pre["wrist_image"][:, :4, :4]))
+
+
 def test_bad_image_encoder_configs_are_refused():
     with pytest.raises(ValueError, match="unknown image_encoder 'vit'; valid: linear, conv"):
         random_model("tiny", image_size=16, patch=4, image_encoder="vit")
     with pytest.raises(ValueError, match="not a multiple of patch"):
         random_model("tiny", image_size=20, patch=8)
+    with pytest.raises(ValueError, match="beside the agent view; valid: image_size > 0"):
+        random_model("tiny", wrist_size=16)
     with pytest.raises(ValueError, match="power of 2"):
         random_model("tiny", image_size=24, patch=6, image_encoder="conv")
 

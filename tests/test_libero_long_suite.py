@@ -397,20 +397,25 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     from suites import get_suite
     from suites.collect import collect, load_demos
     name, out = "put_cube_in_drawer_and_close", tmp_path / "cam.hdf5"
-    assert collect("libero_long", [name], 1, out, progress=False, image_size=32)[name]["successes"] == 1
-    assert load_demos(out)[0]["obs"]["image"].shape[1:] == (32, 32, 3)
+    assert collect("libero_long", [name], 1, out, progress=False, image_size=32, wrist=True)[name]["successes"] == 1
+    demo = load_demos(out)[0]["obs"]
+    assert demo["image"].shape[1:] == demo["wrist_image"].shape[1:] == (32, 32, 3)
+    assert not np.array_equal(demo["image"], demo["wrist_image"])
     with h5py.File(out, "r") as f:
-        assert f["data"].attrs["image_size"] == 32
+        assert f["data"].attrs["image_size"] == 32 and f["data"].attrs["wrist"]
     with pytest.raises(ValueError, match="holds 32 px frames; valid: --image-size 32"):
-        collect("libero_long", [name], 2, out, progress=False, image_size=64)
+        collect("libero_long", [name], 2, out, progress=False, image_size=64, wrist=True)
+    with pytest.raises(ValueError, match="with the wrist camera; valid: --wrist to resume"):
+        collect("libero_long", [name], 2, out, progress=False, image_size=32)
     with pytest.raises(ValueError, match="renders no camera"):
         collect("libero_long", [name], 1, tmp_path / "x.hdf5", progress=False, images=False, image_size=32)
     ck = tmp_path / "cam"
     train.main(["--suite", "libero_long", "--data", str(out), "--out", str(ck), "--d-model", "32", "--layers", "1",
                 "--heads", "2", "--batch", "8", "--steps", "3", "--eval-every", "3", "--save-every", "0",
-                "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2"])
+                "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2",
+                "--obs", "image,wrist_image,proprio"])
     cfg = json.loads((ck / "config.json").read_text())
-    assert (cfg["model"]["image_size"], cfg["model"]["image_encoder"]) == (32, "conv")
+    assert (cfg["model"]["image_size"], cfg["model"]["wrist_size"], cfg["model"]["image_encoder"]) == (32, 32, "conv")
     assert cfg["record"]["hyper"]["aug_shift"] == 2
     model, atok, itok, _ = load_checkpoint(ck)
     policy = TokenPolicy(model, atok, itok, "jacobi")
@@ -419,7 +424,8 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     try:
         obs, _ = env.reset(seed=0)
         policy.reset(task)
-        assert obs["image"].shape == (32, 32, 3) and policy.act(obs).shape[-1] == 7
+        assert policy.env_kwargs == {"image_size": 32, "wrist": True}
+        assert obs["image"].shape == obs["wrist_image"].shape == (32, 32, 3) and policy.act(obs).shape[-1] == 7
     finally:
         env.close()
     assert train.main(["--suite", "libero_long", "--config", "objects", "--data", str(out), "--out",

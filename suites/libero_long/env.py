@@ -63,25 +63,28 @@ def _aim_camera(m, cam, pos, lookat, fovy):
 
 
 class LazyImageObs(dict):
-    """dict whose "image" value is produced by a callback on first access (see module docstring)."""
+    """dict whose camera values ("image", and "wrist_image" with the wrist camera) are produced by callbacks on
+    first access (see module docstring)."""
 
     def __init__(self, data, render):
         super().__init__(data)
-        self._render = render          # () -> image of the state this observation was taken in, or None
+        # key -> () -> that camera's image of the state this observation was taken in; a bare callable is "image"
+        self._renders = {} if render is None else ({"image": render} if callable(render) else dict(render))
 
     def __missing__(self, key):
-        if key != "image" or self._render is None:
+        if key not in self._renders:
             raise KeyError(key)
-        img = self._render()
-        self["image"] = img
+        img = self._renders[key]()
+        self[key] = img
         return img
 
     def _ensure(self):
-        if self._render is not None and not dict.__contains__(self, "image"):
-            self["image"]
+        for key in self._renders:
+            if not dict.__contains__(self, key):
+                self[key]
 
     def __contains__(self, key):
-        return key == "image" and self._render is not None or dict.__contains__(self, key)
+        return key in self._renders or dict.__contains__(self, key)
 
     def __iter__(self):
         self._ensure()
@@ -100,19 +103,22 @@ class LazyImageObs(dict):
         return dict.values(self)
 
     def __reduce__(self):
-        # pickling / deepcopy yields a plain dict with the image rendered (the env itself is not picklable)
+        # pickling / deepcopy yields a plain dict with the images rendered (the env itself is not picklable)
         self._ensure()
         return (dict, (dict(dict.items(self)),))
 
     def __len__(self):
-        return dict.__len__(self) + (0 if dict.__contains__(self, "image") or self._render is None else 1)
+        return dict.__len__(self) + sum(not dict.__contains__(self, k) for k in self._renders)
+
+
+WRIST_CAMERA = "robot0_eye_in_hand"        # robosuite's Panda carries it: the grasp seen from the hand
 
 
 class LiberoLongEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, spec, image_size: int = DEFAULT_IMAGE_SIZE, camera: str = "agentview", render_every_step: bool = False,
-                 full_mesh: bool = False, use_image: bool = True, seed_fn=None):
+                 full_mesh: bool = False, use_image: bool = True, seed_fn=None, wrist: bool = False):
         self.spec_ = spec
         self._seed_fn = seed_fn
         self.max_steps = spec.max_steps
@@ -121,6 +127,7 @@ class LiberoLongEnv(gym.Env):
         self.goal = spec.goal
         self.render_every_step = render_every_step
         self.use_image = use_image
+        self.wrist = wrist and use_image       # a second frame, "wrist_image", of the same size from the hand
         self.image_size = image_size
         self.render_mode = "rgb_array"
         self._m, self._d = self.scene.sim.model._model, self.scene.sim.data._data
@@ -148,6 +155,8 @@ class LiberoLongEnv(gym.Env):
                   "eef_pos": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)}
         if use_image:
             spaces["image"] = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+        if self.wrist:
+            spaces["wrist_image"] = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
 
@@ -237,27 +246,31 @@ class LiberoLongEnv(gym.Env):
         eef = np.asarray(r["robot0_eef_pos"], dtype=np.float32)
         data = {"state": self.state_vector(), "objects": self.object_rows(), "eef_pos": eef,
                 "proprio": np.concatenate([eef, r["robot0_eef_quat"], r["robot0_gripper_qpos"]]).astype(np.float32)}
-        if self.use_image and self.render_every_step:
-            data["image"] = self.render_obs_image()
-        render = None
-        if self.use_image and not self.render_every_step:
+        cameras = ({"image": self._camera, "wrist_image": WRIST_CAMERA} if self.wrist else
+                   {"image": self._camera}) if self.use_image else {}
+        if self.render_every_step:
+            data.update({k: self.render_obs_image(camera=cam) for k, cam in cameras.items()})
+            cameras = {}
+        renders = {}
+        if cameras:
             qpos, fixtures = self._d.qpos.copy(), self._fixture_poses
-            render = lambda: self._render_snapshot(qpos, fixtures)
-        return LazyImageObs(data, render)
+            renders = {k: (lambda cam=cam: self._render_snapshot(qpos, fixtures, cam)) for k, cam in cameras.items()}
+        return LazyImageObs(data, renders)
 
-    def _render_snapshot(self, qpos, fixtures):
+    def _render_snapshot(self, qpos, fixtures, camera=None):
         # always via the scratch data, so an image read now and one read later are bit-identical (the live
         # data's xpos lag its qpos by one physics substep after mj_step)
         m, ids = self._m, fixtures[0]
         live = m.body_pos[ids].copy(), m.body_quat[ids].copy()
         m.body_pos[ids], m.body_quat[ids] = fixtures[1], fixtures[2]
         try:
-            return self.render_obs_image(qpos)
+            return self.render_obs_image(qpos, camera)
         finally:
             m.body_pos[ids], m.body_quat[ids] = live
 
-    def render_obs_image(self, qpos=None) -> np.ndarray:
-        """Agent-view RGB uint8 (H, W, 3) of the current simulator state (or of configuration `qpos`)."""
+    def render_obs_image(self, qpos=None, camera: str | None = None) -> np.ndarray:
+        """Agent-view (or `camera`'s) RGB uint8 (H, W, 3) of the current simulator state (or of configuration
+        `qpos`)."""
         self._scratch.qpos[:] = self._d.qpos if qpos is None else qpos
         mujoco.mj_forward(self._m, self._scratch)
         if self._renderer is None:
@@ -266,7 +279,7 @@ class LiberoLongEnv(gym.Env):
                 atexit.unregister(_close_renderers)
                 atexit.register(_close_renderers)
             _LIVE_RENDERERS.add(self._renderer)
-        self._renderer.update_scene(self._scratch, camera=self._camera, scene_option=self._vopt)
+        self._renderer.update_scene(self._scratch, camera=camera or self._camera, scene_option=self._vopt)
         return self._renderer.render().copy()
 
 
