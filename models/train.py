@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
@@ -158,6 +159,9 @@ def main(argv=None):
                     help="camera tokens: a linear map of each 8x8 patch (default) or a small CNN of stride 8")
     ap.add_argument("--aug-shift", type=int_at_least(0),
                     help="random-shift augmentation of training frames: pad by N pixels and crop back (default 0)")
+    ap.add_argument("--aux-objects", type=number_in(0, lo_open=True),
+                    help="weight of a training-only loss that predicts every object's pose (obs objects) from the "
+                         "image tokens (models/aux_objects.py; the shipped policy still sees pixels only)")
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
                                    "normalisation (e.g. to continue on more demonstrations); the model config must match")
     ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
@@ -206,7 +210,7 @@ def main(argv=None):
         d["state_encoder"] = a.state_encoder
     with refusing():
         check_hf_obs(a.arch, d["obs_keys"])
-    for k in ("image_encoder", "aug_shift"):          # in the record only when set, so older states still resume
+    for k in ("image_encoder", "aug_shift", "aux_objects"):   # in the record only when set: older states resume
         if getattr(a, k) is not None:
             if "image" not in d["obs_keys"]:
                 raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
@@ -224,7 +228,14 @@ def main(argv=None):
 
     demos = load_demos(data_path)
     instr_tok = InstructionTokenizer(max_len=d["instr_len"])
-    data = build_samples(demos, d["chunk"], instr_tok, d["obs_keys"])
+    aux = d.get("aux_objects")
+    # the probe's target is read from the demonstrations beside the model's own perception keys
+    load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
+    try:
+        data = build_samples(demos, d["chunk"], instr_tok, load_keys)
+    except KeyError as e:
+        raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
+                      "with --aux-objects)") from None
     val_demos = split_demos(len(demos), a.val_share, a.seed)
     is_val = np.isin(data["demo"], val_demos)
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
@@ -244,8 +255,15 @@ def main(argv=None):
     if a.init:
         action_tok, init_record = warm_start(model, a.init, a.suite)
     tokens = action_tokens(action_tok, data["actions"])
+    probe = None
+    if aux:                 # made after the model, so the model's initial weights do not depend on it
+        from .aux_objects import ObjectProbe
+        with refusing("--aux-objects: "):
+            probe = ObjectProbe.fit(d["d_model"], data["objects"][train_idx]).to(device).train()
+    # what the training state saves and the optimiser steps: the policy, and the probe when there is one
+    trained = nn.ModuleDict({"policy": model, "probe": probe}) if probe is not None else model
     model.to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=d["lr"], weight_decay=0.01)
+    opt = torch.optim.AdamW(trained.parameters(), lr=d["lr"], weight_decay=0.01)
     # capped below 0.5 as in distill: at 1 or 2 steps 2 / steps leaves OneCycleLR an empty phase (division by zero)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"],
                                                 pct_start=min(0.45, max(0.05, 2.0 / d["steps"])))
@@ -260,7 +278,7 @@ def main(argv=None):
         hyper["init"] = str(a.init)
     t0, history, start = time.time(), [], 0
     if a.resume:
-        start, history, elapsed = load_train_state(state_path, model, opt, sched, g, hyper, a.seed)
+        start, history, elapsed = load_train_state(state_path, trained, opt, sched, g, hyper, a.seed)
         t0 -= elapsed
         print(f"resumed from {state_path} at step {start}")
 
@@ -289,26 +307,35 @@ def main(argv=None):
                 if k in batch:
                     batch[k] = random_shift(batch[k], d["aug_shift"], g)
         tb = tokens[b].to(device)
+        pre = to_prefix(batch, device)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
-            logits = model.forward_train(to_prefix(batch, device), tb)
+            if probe is not None:
+                logits, perception = model.forward_train(pre, tb, hidden=True)
+                aux_loss = probe.loss(perception.float(), pre["objects"])
+            else:
+                logits = model.forward_train(pre, tb)
         loss = F.cross_entropy(logits.float().flatten(0, 1), tb.flatten())
+        bc_loss = loss
+        if probe is not None:
+            loss = loss + aux * aux_loss
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
         scaler.step(opt)
         scaler.update()
         sched.step()
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if (step + 1) % a.eval_every == 0 or step + 1 == d["steps"]:
             ev = evaluate(model, data, tokens, val_idx) if len(val_idx) else {}
-            history.append({"step": step + 1, "train_loss": loss.item(), **{f"val_{k}": v for k, v in ev.items()},
-                            "wall_s": round(time.time() - t0, 1)})
+            history.append({"step": step + 1, "train_loss": bc_loss.item(),
+                            **({"aux_objects_loss": aux_loss.item()} if probe is not None else {}),
+                            **{f"val_{k}": v for k, v in ev.items()}, "wall_s": round(time.time() - t0, 1)})
             tqdm.write(json.dumps(history[-1]))
         if a.save_every and (step + 1) % a.save_every == 0 and step + 1 < d["steps"]:
             save_checkpoint(out, model.eval(), action_tok, instr_tok, record(partial=True))
             model.train()
-            save_train_state(state_path, step + 1, model, opt, sched, g, hyper, a.seed, history, time.time() - t0)
+            save_train_state(state_path, step + 1, trained, opt, sched, g, hyper, a.seed, history, time.time() - t0)
     rec = record(partial=False)
     save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
     print(f"saved {out} after {rec['train_wall_s']} s")

@@ -430,11 +430,13 @@ class TokenModel(nn.Module):
         first = 0 if instruction else c.instr_len
         return x + self.pos_emb.weight[first:first + x.shape[1]]
 
-    def forward_train(self, prefix: dict, actions: torch.Tensor, action_inputs: torch.Tensor | None = None):
+    def forward_train(self, prefix: dict, actions: torch.Tensor, action_inputs: torch.Tensor | None = None,
+                      hidden: bool = False):
         """Teacher-forced logits (B, n, V) for action tokens; position i is predicted from inputs before it.
 
         `action_inputs` (default: `actions`) are the tokens fed in, so consistency training can feed a Jacobi state Y
-        and read the predictions at every position in one pass.
+        and read the predictions at every position in one pass. `hidden`: also return the last layer's states of
+        the perception tokens (B, n_perception, d), for a training-only auxiliary head (models/aux_objects.py).
         """
         inp = actions if action_inputs is None else action_inputs
         P = self.cfg.prefix_len
@@ -442,7 +444,8 @@ class TokenModel(nn.Module):
         x = torch.cat([self.embed_prefix(prefix), self.action_emb(inp[:, :-1]) + self.pos_emb.weight[P:P + n - 1]], 1)
         for i, blk in enumerate(self.blocks):
             x, _ = blk(x, None, i, 0)
-        return self.head(self.ln_f(x[:, P - 1:]))
+        logits = self.head(self.ln_f(x[:, P - 1:]))
+        return (logits, x[:, self.cfg.perception]) if hidden else logits
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

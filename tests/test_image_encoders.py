@@ -79,3 +79,31 @@ def test_random_shift_crops_the_edge_padded_frame():
         assert hits, f"frame {i} is not a crop of its padded frame"
         offsets.append(hits[0])
     assert len(set(offsets)) > 4                         # offsets drawn per frame, not one for the batch
+
+
+def test_object_probe_reads_occupied_slots_and_learns_poses_from_tokens():
+    from models.aux_objects import ObjectProbe
+    torch.manual_seed(0)
+    objects = torch.zeros(64, 3, 5)
+    objects[:, :2, 0] = torch.tensor([3.0, 7.0])                  # two occupied slots, the third empty
+    objects[:, :2, 1:] = torch.randn(64, 2, 4)
+    probe = ObjectProbe.fit(16, objects.numpy())
+    assert torch.allclose(probe.mean, objects[:, :2, 1:].reshape(-1, 4).mean(0).double().float(), atol=1e-5)
+    # an empty slot's numbers never count: garbage there leaves the loss unchanged
+    tokens = torch.randn(64, 6, 16)
+    noisy = objects.clone()
+    noisy[:, 2, 1:] = 1e6
+    assert probe.loss(tokens, noisy).item() == pytest.approx(probe.loss(tokens, objects).item())
+    # tokens that hold the poses linearly: the probe learns to read them
+    w = torch.randn(8, 16)
+    tokens = torch.cat([objects[:, :2, 1:].reshape(64, 1, 8) @ w, torch.randn(64, 5, 16)], 1)
+    opt = torch.optim.Adam(probe.parameters(), lr=1e-2)
+    first = probe.loss(tokens, objects).item()
+    for _ in range(300):
+        opt.zero_grad()
+        loss = probe.loss(tokens, objects)
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.2 * first
+    with pytest.raises(ValueError, match="no occupied object slot"):
+        ObjectProbe.fit(16, np.zeros((4, 3, 5), dtype=np.float32))

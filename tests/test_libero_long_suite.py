@@ -413,8 +413,19 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     train.main(["--suite", "libero_long", "--data", str(out), "--out", str(ck), "--d-model", "32", "--layers", "1",
                 "--heads", "2", "--batch", "8", "--steps", "3", "--eval-every", "3", "--save-every", "0",
                 "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2",
-                "--obs", "image,wrist_image,proprio"])
+                "--obs", "image,wrist_image,proprio", "--aux-objects", "0.5"])
     cfg = json.loads((ck / "config.json").read_text())
+    assert cfg["record"]["hyper"]["aux_objects"] == 0.5 and "aux_objects_loss" in cfg["record"]["history"][-1]
+    assert cfg["model"]["object_slots"] == 0                  # the probe's target is not the policy's input
+    # with the probe, an interrupted training resumes bit for bit too (its weights are in the training state)
+    from safetensors.torch import load_file
+    common = ["--suite", "libero_long", "--data", str(out), "--d-model", "32", "--layers", "1", "--heads", "2",
+              "--batch", "8", "--steps", "4", "--eval-every", "2", "--save-every", "2", "--threads", "1",
+              "--val-share", "0", "--obs", "image,proprio", "--aux-objects", "1", "--state", str(tmp_path / "s.pt")]
+    train.main([*common, "--out", str(tmp_path / "full")])
+    train.main([*common, "--out", str(tmp_path / "resumed"), "--resume"])
+    a, b = load_file(str(tmp_path / "full/model.safetensors")), load_file(str(tmp_path / "resumed/model.safetensors"))
+    assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a) and not any("probe" in k for k in a)
     assert (cfg["model"]["image_size"], cfg["model"]["wrist_size"], cfg["model"]["image_encoder"]) == (32, 32, "conv")
     assert cfg["record"]["hyper"]["aug_shift"] == 2
     model, atok, itok, _ = load_checkpoint(ck)
