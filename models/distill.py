@@ -193,10 +193,20 @@ def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path
         raise ValueError(f"{what}: its model or action tokenizer differs from {teacher_path}'s; valid: {valid}")
 
 
+def _today(path) -> Path:
+    """A checkpoint path under today's name: a shipped checkpoint recorded under a former name (names.json's
+    aliases, e.g. teacher_objects = teacher) resolves to the folder it is now."""
+    from .checkpoint import SHIPPED, shipped_path
+    p = Path(path)
+    if p.parent.parent.resolve() == SHIPPED.resolve():
+        p = shipped_path(p.parent.name, p.name) or p
+    return p.resolve()
+
+
 def require_student_of(init_path: Path, init_cfg: dict, teacher_path: Path) -> None:
     """--init continues a student of the teacher being distilled, not of another one."""
     init_teacher = init_cfg.get("record", {}).get("teacher")
-    if init_teacher is not None and Path(init_teacher).resolve() != Path(teacher_path).resolve():
+    if init_teacher is not None and _today(init_teacher) != _today(teacher_path):
         raise ValueError(f"--init {init_path} was distilled from {init_teacher}, not from {teacher_path}; valid: a "
                          "student of the teacher being distilled")
 

@@ -236,3 +236,12 @@ def test_interpolated_student_lies_between_its_endpoints(teacher, tmp_path):
     with pytest.raises(ValueError, match="differs from .*a.s; valid: a student of --a.s teacher"):
         interpolate(tmp_path / "a", tmp_path / "other", 0.5, tmp_path / "x")
     assert not (tmp_path / "x").exists()
+
+
+def test_a_student_recorded_under_its_teachers_former_name_is_its_student():
+    from pathlib import Path
+    from models.distill import require_student_of
+    record = {"record": {"teacher": "models/checkpoints/libero_long/teacher_objects"}}    # the teacher's old name
+    require_student_of(Path("s"), record, Path("models/checkpoints/libero_long/teacher"))
+    with pytest.raises(ValueError, match="not from .*teacher_camera; valid: a student of the teacher"):
+        require_student_of(Path("s"), record, Path("models/checkpoints/libero_long/teacher_camera"))
