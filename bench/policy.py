@@ -56,7 +56,7 @@ class TokenPolicy:
         self.needs_image = bool(model.cfg.image_size)
         c = model.cfg
         # the frames the model was trained on: the runner builds this policy's environments to render them
-        wrist = getattr(c, "wrist_size", 0)
+        wrist = c.wrist_size
         self.env_kwargs = {**({"image_size": c.image_size} if c.image_size else {}),
                            **({"wrist": True} if wrist else {})}
         self.keys = [k for k, on in (("state", c.state_dim), ("objects", c.object_slots), ("proprio", c.proprio_dim),

@@ -63,6 +63,7 @@ class HFConfig:
     suite: str = ""
     # our perception inputs the HF wrapper does not take (kept so policy, data and synthetic code read one config)
     image_size: ClassVar[int] = 0
+    wrist_size: ClassVar[int] = 0
     object_slots: ClassVar[int] = 0
     object_cols: ClassVar[int] = 0
     object_kinds: ClassVar[int] = 0
