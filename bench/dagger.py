@@ -153,6 +153,7 @@ def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
     import h5py
     from tqdm import tqdm
 
+    from models.data import IMAGE_KEYS
     from suites import get_suite
     from suites.collect import demo_names
 
@@ -176,7 +177,7 @@ def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
             task = str(g.attrs["task"])
             ex = experts.setdefault(task, suite.task(task).make_expert())
             ex.reset()
-            obs = {k: g["obs"][k][()] for k in g["obs"].keys() if k not in ("image", "wrist_image")}
+            obs = {k: g["obs"][k][()] for k in g["obs"].keys() if k not in IMAGE_KEYS}
             old = g["actions"][()]
             new = np.stack([np.asarray(ex.act({k: v[t] for k, v in obs.items()}), np.float32)
                             for t in range(len(old))])

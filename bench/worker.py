@@ -65,12 +65,13 @@ def _policy(mi: int):
 
 
 def _env_kwargs(policy) -> dict:
-    """What the policy needs its environments built with (a camera policy: its frame size), {} for the defaults."""
+    """What the policy needs its environments built with (a camera policy: its frame size and cameras), {} for the
+    defaults; environments are kept per (task, these), so methods with other frames get their own."""
     return dict(getattr(policy, "env_kwargs", None) or {})
 
 
-def _make_env(task, kwargs: dict):
-    return task.make_env(**kwargs) if kwargs else task.make_env()
+def _env_key(task_name: str, kwargs: dict) -> tuple:
+    return task_name, tuple(sorted(kwargs.items()))
 
 
 def _slots(mi: int, task_name: str, b: int) -> list[tuple]:
@@ -79,8 +80,8 @@ def _slots(mi: int, task_name: str, b: int) -> list[tuple]:
     base = _policy(mi)
     envs = _W["slot_envs"] = _W.get("slot_envs", {})
     task, kw = _W["suite"].task(task_name), _env_kwargs(base)
-    have = envs.setdefault((task_name, tuple(sorted(kw.items()))), [])
-    have += [_make_env(task, kw) for _ in range(b - len(have))]
+    have = envs.setdefault(_env_key(task_name, kw), [])
+    have += [task.make_env(**kw) for _ in range(b - len(have))]
     pols = _W["slots"].setdefault(mi, [base])
     while len(pols) < b:
         pols.append(base.spawn() if hasattr(base, "spawn") else build_policy(
@@ -100,9 +101,9 @@ def run_unit(unit: tuple[int, str, tuple[int, ...]]):
     if b == 1:
         policy = _policy(mi)
         kw = _env_kwargs(policy)
-        key = (task_name, tuple(sorted(kw.items())))       # methods with other frame sizes get their own env
+        key = _env_key(task_name, kw)
         if key not in _W["envs"]:
-            _W["envs"][key] = _make_env(task, kw)
+            _W["envs"][key] = task.make_env(**kw)
         env = _W["envs"][key]
         for e in episodes:
             seed = suite.seed(task_name, "eval", e)

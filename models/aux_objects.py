@@ -13,6 +13,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .data import object_stats
+
 
 class ObjectProbe(nn.Module):
     def __init__(self, d: int, slots: int, cols: int, heads: int = 4):
@@ -27,14 +29,10 @@ class ObjectProbe(nn.Module):
     def fit(cls, d: int, objects: np.ndarray, heads: int = 4) -> "ObjectProbe":
         """A probe for rows shaped like `objects` (N, slots, 1 + cols), normalised over the occupied slots."""
         probe = cls(d, objects.shape[1], objects.shape[2] - 1, heads)
-        o = torch.as_tensor(objects, dtype=torch.float64)
-        x = o[o[..., 0] > 0][:, 1:]
-        if not len(x):
-            raise ValueError("no occupied object slot (kind index > 0) in the training samples; valid: demonstrations "
-                             "recorded with obs['objects'] (LIBERO-Long-like collections hold it)")
+        mean, std = object_stats(objects)             # the object tokens' normalisation (models/data.py)
         with torch.no_grad():
-            probe.mean.copy_(x.mean(0))
-            probe.std.copy_(x.std(0).clamp_min(1e-3))
+            probe.mean.copy_(mean)
+            probe.std.copy_(std)
         return probe
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:

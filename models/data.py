@@ -58,6 +58,17 @@ def pad_features(x: np.ndarray, width: int) -> np.ndarray:
     return np.concatenate([x, np.zeros((*x.shape[:-1], width - x.shape[-1]), dtype=x.dtype)], -1)
 
 
+def object_stats(objects) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, std) float64 of the numbers of obs["objects"] rows (N, slots, 1 + cols) over the occupied slots only
+    (kind index > 0), std floored at 1e-3: the object tokens' input normalisation and the object probe's target's."""
+    o = torch.as_tensor(objects, dtype=torch.float64)
+    x = o[o[..., 0] > 0][:, 1:]
+    if not len(x):
+        raise ValueError("no occupied object slot (kind index > 0) in the training samples; valid: demonstrations "
+                         "recorded with obs['objects'] (LIBERO-Long-like collections hold it)")
+    return x.mean(0), x.std(0).clamp_min(1e-3)
+
+
 def random_shift(images: np.ndarray, pad: int, g) -> np.ndarray:
     """DrQ's random-shift augmentation: (B, H, W, 3) uint8 frames, each padded by `pad` pixels (edge replicated) and
     cropped back to H x W at an offset drawn from the torch generator `g`, so a policy learned from few

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from suites.cli import Parser, Refused, command, int_at_least, number_in, refusing
 
 from .checkpoint import save_checkpoint
-from .data import IMAGE_KEYS, action_tokens, build_samples, random_shift, to_prefix
+from .data import IMAGE_KEYS, action_tokens, build_samples, object_stats, random_shift, to_prefix
 from .device import add_device_args, check_device
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 from .transformer import ModelConfig, TokenModel
@@ -108,10 +108,9 @@ def _normalised(model, samples, obs_keys):
                 getattr(model, f"{k}_mean").copy_(x.mean(0))
                 getattr(model, f"{k}_std").copy_(x.std(0).clamp_min(1e-3))
         if "objects" in obs_keys:                    # over the occupied slots only (kind index > 0)
-            o = torch.as_tensor(samples["objects"], dtype=torch.float64)
-            x = o[o[..., 0] > 0][:, 1:]
-            model.objects_mean.copy_(x.mean(0))
-            model.objects_std.copy_(x.std(0).clamp_min(1e-3))
+            mean, std = object_stats(samples["objects"])
+            model.objects_mean.copy_(mean)
+            model.objects_std.copy_(std)
     return model
 
 

@@ -391,7 +391,7 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     import h5py
     import json
     from bench.policy import TokenPolicy
-    from bench.worker import _env_kwargs, _make_env
+    from bench.worker import _env_kwargs
     from models import train
     from models.checkpoint import load_checkpoint
     from suites import get_suite
@@ -431,7 +431,7 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     model, atok, itok, _ = load_checkpoint(ck)
     policy = TokenPolicy(model, atok, itok, "jacobi")
     task = get_suite("libero_long").task(name)
-    env = _make_env(task, _env_kwargs(policy))
+    env = task.make_env(**_env_kwargs(policy))
     try:
         obs, _ = env.reset(seed=0)
         policy.reset(task)

@@ -66,10 +66,9 @@ class LazyImageObs(dict):
     """dict whose camera values ("image", and "wrist_image" with the wrist camera) are produced by callbacks on
     first access (see module docstring)."""
 
-    def __init__(self, data, render):
+    def __init__(self, data, renders: dict):
         super().__init__(data)
-        # key -> () -> that camera's image of the state this observation was taken in; a bare callable is "image"
-        self._renders = {} if render is None else ({"image": render} if callable(render) else dict(render))
+        self._renders = renders        # key -> () -> that camera's image of the state this observation was taken in
 
     def __missing__(self, key):
         if key not in self._renders:
@@ -117,8 +116,9 @@ WRIST_CAMERA = "robot0_eye_in_hand"        # robosuite's Panda carries it: the g
 class LiberoLongEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, spec, image_size: int = DEFAULT_IMAGE_SIZE, camera: str = "agentview", render_every_step: bool = False,
-                 full_mesh: bool = False, use_image: bool = True, seed_fn=None, wrist: bool = False):
+    def __init__(self, spec, image_size: int = DEFAULT_IMAGE_SIZE, camera: str = "agentview",
+                 render_every_step: bool = False, full_mesh: bool = False, use_image: bool = True, seed_fn=None,
+                 wrist: bool = False):
         self.spec_ = spec
         self._seed_fn = seed_fn
         self.max_steps = spec.max_steps
@@ -246,8 +246,9 @@ class LiberoLongEnv(gym.Env):
         eef = np.asarray(r["robot0_eef_pos"], dtype=np.float32)
         data = {"state": self.state_vector(), "objects": self.object_rows(), "eef_pos": eef,
                 "proprio": np.concatenate([eef, r["robot0_eef_quat"], r["robot0_gripper_qpos"]]).astype(np.float32)}
-        cameras = ({"image": self._camera, "wrist_image": WRIST_CAMERA} if self.wrist else
-                   {"image": self._camera}) if self.use_image else {}
+        cameras = {}
+        if self.use_image:
+            cameras = {"image": self._camera, **({"wrist_image": WRIST_CAMERA} if self.wrist else {})}
         if self.render_every_step:
             data.update({k: self.render_obs_image(camera=cam) for k, cam in cameras.items()})
             cameras = {}
