@@ -78,6 +78,7 @@ class TokenPolicy:
         self.last, self._instr, self._instr_kv, self._salt, self._calls = None, None, None, 0, 0
         self._prev = np.zeros(c.action_dim, dtype=np.float32)   # the action executed before this call
         self._prev_tokens = None                                # the tokens decoded at the last call
+        self._carry: dict = {}                                  # a carrying decoder's per-episode state
 
     def reset(self, task, episode_seed: int = 0) -> None:
         self._instr = torch.as_tensor(self.instr_tok.encode(task.instruction)[None]).to(self.device)
@@ -89,6 +90,7 @@ class TokenPolicy:
         self._calls = 0
         self._prev[:] = 0.0
         self._prev_tokens = None
+        self._carry = {}
 
     def _prefix(self, obs: dict) -> dict:
         """The model's prefix for one observation (batch 1): the same tensors models.data.to_prefix builds."""
@@ -127,7 +129,7 @@ class TokenPolicy:
         """Another policy on the same model, decoder and options with its own per-episode state: one per environment
         a worker steps in lockstep (bench.batched), so their prefixes decode as one batch."""
         other = copy.copy(self)
-        other.last, other._prev, other._prev_tokens = None, self._prev.copy(), None
+        other.last, other._prev, other._prev_tokens, other._carry = None, self._prev.copy(), None, {}
         return other
 
     def calibrate(self, obs: dict, repeats: int = 7) -> dict[str, float]:
@@ -208,7 +210,8 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
             seeds = [(p._salt + p._calls) % 2**31 for p in policies]
             opts = {**opts, "seed": seeds[0] if B == 1 else seeds}
         res, prefill_s, decode_s = p0.decoder.run(
-            p0.model, prefix, validate=False, previous=_previous(policies) if p0._wants_previous else None, **opts)
+            p0.model, prefix, validate=False, previous=_previous(policies) if p0._wants_previous else None,
+            carry=[p._carry for p in policies] if p0.decoder.carries else None, **opts)
         actions, non_action = p0._actions(res.tokens)
     if p0.execute is not None:
         actions = actions[:, :p0.execute]
@@ -231,6 +234,8 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
                   "trajectory": None if res.trajectory is None else res.trajectory[i].cpu().numpy()}
         if p0.check_ar:
             p.last["agreement_ar"], p.last["action_l1_ar"] = float(agree[i]), float(l1[i])
+        if "reused" in p._carry:
+            p.last["reused_tokens"] = p._carry["reused"]
         p._calls += 1
         p._prev = np.asarray(actions[i, -1], dtype=np.float32).copy()
         p._prev_tokens = res.tokens[i:i + 1]
@@ -266,5 +271,7 @@ def warm_up(policy, obs: dict, calls: int = 3) -> None:
     for _ in range(calls):
         policy.act(obs)
     policy.last = None
+    if getattr(policy, "_carry", None):     # a carrying decoder starts the timed calls as at an episode's start
+        policy._carry = {}
 
 

@@ -13,7 +13,8 @@ import traceback
 import numpy as np
 
 DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
-                 "agreement_ar", "action_l1_ar", "non_action", "batch_size", "latency_share_s")
+                 "agreement_ar", "action_l1_ar", "non_action", "batch_size", "latency_share_s",
+                 "reused_tokens")
 
 
 class Episode:

@@ -40,6 +40,8 @@ class Decoder:
     prefill: Callable | None = None            # None: model.prefill(prefix)
     help: str = ""
     iterative: bool = False                    # True when it records a Jacobi trajectory
+    carries: bool = False                      # True when it keeps state across an episode's calls: the policy
+                                               # passes carry= (one dict per batch row, emptied at each reset)
 
     def resolve(self, model=None, **given) -> dict:
         """Validated options with defaults filled in; raises ValueError naming the problem and what is valid."""
@@ -67,13 +69,17 @@ class Decoder:
             out[key] = val
         return out
 
-    def run(self, model, prefix: dict, n: int | None = None, validate: bool = True, previous=None, **options):
+    def run(self, model, prefix: dict, n: int | None = None, validate: bool = True, previous=None, carry=None,
+            **options):
         """prefill + decode; returns (DecodeResult, prefill seconds, decode seconds). `validate=False` skips the
         option checks for callers that resolved the options once (a policy's hot path). `previous`: the tokens the
-        caller decoded at its last call (B, n), for decoders that start from them (init=prev); None at a first call."""
+        caller decoded at its last call (B, n), for decoders that start from them (init=prev); None at a first call.
+        `carry`: a carrying decoder's per-episode state, one dict per batch row (empty at an episode's start)."""
         opts = self.resolve(model, **options) if validate else options
         if previous is not None:
             opts = {**opts, "previous": previous}
+        if carry is not None:
+            opts = {**opts, "carry": carry}
         n = model.tokens_per_chunk if n is None else n
         t0 = time.perf_counter()
         pre = (self.prefill or _default_prefill)(model, prefix, **opts)

@@ -62,7 +62,7 @@ HF_OBS = ("state", "proprio")               # the perception the HF wrapper's pr
 
 
 def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
-               state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear"):
+               state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear", patch: int = 8):
     a = samples["actions"]
     if arch != "ours":
         return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
@@ -76,7 +76,7 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0,
                       wrist_size=samples["wrist_image"].shape[1] if "wrist_image" in obs_keys else 0,
-                      image_encoder=image_encoder)
+                      image_encoder=image_encoder, patch=patch)
     return _normalised(TokenModel(cfg), samples, obs_keys)
 
 
@@ -155,7 +155,10 @@ def main(argv=None):
     ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
                     help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
     ap.add_argument("--image-encoder", choices=("linear", "conv"),
-                    help="camera tokens: a linear map of each 8x8 patch (default) or a small CNN of stride 8")
+                    help="camera tokens: a linear map of each patch (default) or a small CNN of the patch's stride")
+    ap.add_argument("--patch", type=int_at_least(1),
+                    help="camera patch side in pixels, one token per patch (default 8; 16 at 128 px gives 64 tokens "
+                         "per camera)")
     ap.add_argument("--aug-shift", type=int_at_least(0),
                     help="random-shift augmentation of training frames: pad by N pixels and crop back (default 0)")
     ap.add_argument("--aux-objects", type=number_in(0, lo_open=True),
@@ -209,7 +212,7 @@ def main(argv=None):
         d["state_encoder"] = a.state_encoder
     with refusing():
         check_hf_obs(a.arch, d["obs_keys"])
-    for k in ("image_encoder", "aug_shift", "aux_objects"):   # in the record only when set: older states resume
+    for k in ("image_encoder", "patch", "aug_shift", "aux_objects"):   # in the record only when set: older states resume
         if getattr(a, k) is not None:
             if "image" not in d["obs_keys"]:
                 raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
@@ -247,7 +250,7 @@ def main(argv=None):
     try:
         model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
-                           arch=a.arch, image_encoder=d.get("image_encoder", "linear"))
+                           arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8))
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     init_record = None

@@ -80,6 +80,16 @@ class ModelConfig:
         return slice(self.instr_len, self.instr_len + self.n_state_tokens + self.object_slots + self.n_image_tokens)
 
     @property
+    def cameras(self) -> dict[str, slice]:
+        """Prefix positions of each camera's tokens, by observation key (what token reuse compares frame by frame)."""
+        out, at = {}, self.instr_len + self.n_state_tokens + self.object_slots
+        for key, size in (("image", self.image_size), ("wrist_image", self.wrist_size)):
+            if size:
+                out[key] = slice(at, at + (size // self.patch) ** 2)
+                at = out[key].stop
+        return out
+
+    @property
     def prefix_len(self) -> int:
         return self.perception.stop + (1 if self.proprio_dim else 0)
 
@@ -134,21 +144,31 @@ class Block(nn.Module):
         self.ff = nn.Sequential(nn.Linear(d, cfg.ff_mult * d), nn.GELU(), nn.Linear(cfg.ff_mult * d, d))
         self.dropout = cfg.dropout
 
-    def forward(self, x, cache: KVCache | None, layer: int, start: int, want_last_attn: bool = False):
+    def forward(self, x, cache: KVCache | None, layer: int, start: int, want_last_attn: bool = False,
+                rows: torch.Tensor | None = None):
+        """`rows` (T,) sorted: x holds those scattered positions (token reuse, TokenModel.prefill_reuse); their keys
+        and values are written in place and each attends to every cached row up to its own position."""
         # F.* on the modules' own parameters rather than module calls: the same kernels (bit-identical), without
         # nn.Module.__call__'s bookkeeping, which is a visible share of a 1-token step of a model this small
         B, T, D = x.shape
         ln1, ln2, ff_in, ff_out = self.ln1, self.ln2, self.ff[0], self.ff[2]
         h = F.layer_norm(x, ln1.normalized_shape, ln1.weight, ln1.bias, ln1.eps)
         q, k, v = F.linear(h, self.qkv.weight, self.qkv.bias).view(B, T, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
-        if cache is None:                                  # training: one causal pass, no cache
+        if rows is not None:
+            cache.k[layer][:, :, rows] = k
+            cache.v[layer][:, :, rows] = v
+            S = int(rows[-1]) + 1
+            keys, vals, p0 = cache.k[layer][:, :, :S], cache.v[layer][:, :, :S], -1
+        elif cache is None:                                # training: one causal pass, no cache
             keys, vals, p0 = k, v, 0
         else:
             p0 = start - cache.offset[layer]               # physical row of the block's first token
             cache.k[layer][:, :, p0:p0 + T] = k
             cache.v[layer][:, :, p0:p0 + T] = v
             keys, vals = cache.k[layer][:, :, :p0 + T], cache.v[layer][:, :, :p0 + T]
-        if T == 1:
+        if rows is not None:
+            mask, causal = torch.arange(keys.shape[2], device=x.device)[None] <= rows[:, None], False
+        elif T == 1:
             mask, causal = None, False
         elif p0 == 0:
             mask, causal = None, True
@@ -173,20 +193,24 @@ IMAGE_ENCODERS = ("linear", "conv")
 
 class ConvStem(nn.Module):
     """(B, 3, H, W) in [-1, 1] -> (B, (H/stride)^2, d) tokens, row-major over the feature map, as the linear patches
-    are: 3x3 convolutions of stride 2 (32, 64, then d channels, log2(stride) of them) and a 1x1 projection, so each
-    token sees its patch and a ring around it, and the tokens keep their place in the image for pruning."""
+    are: a 4 x 4 stride-4 patchify convolution to 32 channels (ConvNeXt's stem), then 3 x 3 convolutions of stride 2
+    doubling the width (at most d) up to the stride, and a 1 x 1 projection, so each token sees its patch and a ring
+    around it, and the tokens keep their place in the image for pruning. The patchify stem instead of stride-2 3 x 3
+    convolutions from full resolution: at 128 px and stride 16 it costs 12 M multiply-adds per frame instead of 51 M
+    (measured: the earlier stem was 85% of a training step on this CPU), and a 4 x 4 patch keeps a 5-pixel object."""
 
     def __init__(self, stride: int, d: int):
         super().__init__()
         n = int(math.log2(stride))
         if 2 ** n != stride or n < 1:
             raise ValueError(f"the conv image encoder needs a patch that is a power of 2 (2, 4, 8, 16), not {stride}")
-        widths = [3] + [min(32 * 2 ** i, d) for i in range(n)]
-        layers = []
-        for a, b in zip(widths[:-1], widths[1:]):
-            layers += [nn.Conv2d(a, b, 3, stride=2, padding=1), nn.GELU()]
+        k = min(4, stride)
+        layers, width = [nn.Conv2d(3, 32, k, stride=k), nn.GELU()], 32
+        for _ in range(n - int(math.log2(k))):
+            layers += [nn.Conv2d(width, min(2 * width, max(d, 32)), 3, stride=2, padding=1), nn.GELU()]
+            width = min(2 * width, max(d, 32))
         self.convs = nn.Sequential(*layers)
-        self.proj = nn.Conv2d(widths[-1], d, 1)
+        self.proj = nn.Conv2d(width, d, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.proj(self.convs(x)).flatten(2).transpose(1, 2)
@@ -290,6 +314,45 @@ class TokenModel(nn.Module):
         positions P-1..P+T-1, the cache of length P+T with prefix_len P): prefill + forward(tokens, cache, P) fused."""
         return self._encode(prefix, tokens, None)
 
+    @property
+    def cameras(self) -> dict[str, slice]:
+        return self.cfg.cameras
+
+    @property
+    def patch(self) -> int:
+        return self.cfg.patch
+
+    @torch.no_grad()
+    def prefill_reuse(self, prefix: dict, reference: KVCache, rows: torch.Tensor) -> tuple[torch.Tensor, KVCache]:
+        """Token reuse across calls (VLA-Cache's idea): a prefill that runs only the prefix positions `rows` (sorted,
+        ending at the last prefix position) through the layers and takes every other position's keys and values, at
+        every layer, from `reference` (an earlier prefill's cache of the same layout). Exact when every reused
+        position precedes the first position whose input changed (under causal attention nothing before it can
+        differ); an approximation after it: a reused token's keys and values were computed on the inputs of its
+        earlier call. -> (logits at the last prefix position (B, V), a new cache; `reference` is left unchanged)."""
+        c, P = self.cfg, self.cfg.prefix_len
+        rows = torch.as_tensor(rows, dtype=torch.long, device=self.pos_emb.weight.device)
+        if rows.ndim != 1 or not len(rows) or int(rows[-1]) != P - 1 or (len(rows) > 1 and bool((rows.diff() <= 0).any())) \
+                or int(rows[0]) < 0:
+            raise ValueError(f"rows must be sorted distinct prefix positions ending at the last one ({P - 1}); "
+                             f"got {rows.tolist()}")
+        if reference.prefix_len != P or any(reference.offset):
+            raise ValueError("reference must be a full (unpruned) prefill cache of this model's prefix "
+                             f"(prefix_len {P}); got prefix_len {reference.prefix_len}, offsets {reference.offset}")
+        x = self.embed_prefix(prefix)                          # every position (the instruction's is a lookup)
+        B = x.shape[0]
+        if reference.batch != B:
+            raise ValueError(f"reference holds {reference.batch} batch rows, the prefix {B}")
+        cache = self.new_cache(B, x.dtype, x.device)
+        for i in range(c.n_layers):
+            cache.k[i][:, :, :P] = reference.k[i][:, :, :P]
+            cache.v[i][:, :, :P] = reference.v[i][:, :, :P]
+        x = x[:, rows]
+        for i, blk in enumerate(self.blocks):
+            x, _ = blk(x, cache, i, 0, rows=rows)
+        cache.length = cache.prefix_len = P
+        return self.head(self.ln_f(x[:, -1])), cache
+
     @torch.no_grad()
     def encode_instruction(self, instruction: torch.Tensor) -> InstructionKV:
         """Keys and values of the instruction (B, instr_len) at every layer, for `prefix["instruction_kv"]`."""
@@ -371,6 +434,15 @@ class TokenModel(nn.Module):
         """A cache holding only batch rows `rows` (a copy): lets Jacobi drop converged elements from the batch."""
         return KVCache([k.index_select(0, rows) for k in state.k], [v.index_select(0, rows) for v in state.v],
                        list(state.offset), state.length, state.prefix_len)
+
+    @staticmethod
+    def stack(states: list[KVCache]) -> KVCache:
+        """One cache of the batch rows of `states` in order (the same layout and lengths): select's inverse."""
+        a = states[0]
+        if any(s.length != a.length or s.prefix_len != a.prefix_len or s.offset != a.offset for s in states):
+            raise ValueError("caches to stack must have the same length, prefix_len and pruning offsets")
+        return KVCache([torch.cat(k) for k in zip(*(s.k for s in states))],
+                       [torch.cat(v) for v in zip(*(s.v for s in states))], list(a.offset), a.length, a.prefix_len)
 
     # -- internals ----------------------------------------------------------------------------------------------
     def new_cache(self, batch: int, dtype, device) -> KVCache:

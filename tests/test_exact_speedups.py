@@ -17,7 +17,7 @@ from models.tokenizers import ActionTokenizer, InstructionTokenizer
 CASES = [("ar", {}), ("jacobi", {}), ("jacobi", {"init": "zeros"}), ("early_exit", {"sigma": 1}),
          ("early_exit", {"sigma": 2}), ("fastv", {"k": 2, "ratio": 0.5}), ("fastv", {"k": 1, "ratio": 0.0}),
          ("one_forward", {}), ("one_forward", {"sigma": 3}), ("relaxed", {"tau": 0}), ("relaxed", {"tau": 3}),
-         ("jacobi_commit", {})]
+         ("jacobi_commit", {}), ("token_reuse", {"threshold": 2.0})]
 
 
 def with_instruction_kv(model, prefix):
@@ -42,8 +42,9 @@ def test_instruction_cache_changes_no_output_float64(models64, name, opts):
         for batch, seed in [(1, s) for s in range(4)] + [(4, 10 + s) for s in range(3)]:
             pre = random_prefix(m.cfg, batch, seed)
             o = {**opts, **({"seed": seed} if dec.iterative else {})}
-            plain, _, _ = dec.run(m, pre, **o)
-            cached, _, _ = dec.run(m, with_instruction_kv(m, pre), **o)
+            carry = (lambda: {"carry": [{} for _ in range(batch)]}) if dec.carries else dict
+            plain, _, _ = dec.run(m, pre, **o, **carry())
+            cached, _, _ = dec.run(m, with_instruction_kv(m, pre), **o, **carry())
             assert torch.equal(plain.tokens, cached.tokens), (name, opts, batch, seed)
             assert torch.equal(plain.forward_passes, cached.forward_passes)
             if plain.trajectory is not None:
