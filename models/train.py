@@ -120,6 +120,7 @@ def split_demos(n_demos: int, val_share: float, seed: int) -> np.ndarray:
 
 
 @torch.no_grad()
+@torch.no_grad()
 def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512) -> dict:
     model.eval()
     loss = acc = 0.0
@@ -228,17 +229,19 @@ def main(argv=None):
     check_train(a, d["obs_keys"], data_path, out, state_path)    # every path and option, before any work
     torch.manual_seed(a.seed)
 
-    demos = load_demos(data_path)
     instr_tok = InstructionTokenizer(max_len=d["instr_len"])
     aux = d.get("aux_objects")
     # the probe's target is read from the demonstrations beside the model's own perception keys
     load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
+    demos = load_demos(data_path, obs_keys=load_keys)      # only what is trained on: camera frames are GBs
     try:
         data = build_samples(demos, d["chunk"], instr_tok, load_keys)
     except KeyError as e:
         raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
                       "with --aux-objects)") from None
-    val_demos = split_demos(len(demos), a.val_share, a.seed)
+    n_demos = len(demos)
+    del demos                # the samples hold a copy of every array: keeping both would double the frames' memory
+    val_demos = split_demos(n_demos, a.val_share, a.seed)
     is_val = np.isin(data["demo"], val_demos)
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
     action_tok = ActionTokenizer.fit(data["actions"][train_idx].reshape(-1, data["actions"].shape[-1]),
@@ -248,7 +251,9 @@ def main(argv=None):
     if a.dtype != "float32":
         d["dtype"] = a.dtype        # mixed precision changes the result: part of the record too
     try:
-        model = make_model(suite, {k: data[k][train_idx] for k in data}, d["obs_keys"], d["chunk"], d["d_model"],
+        # the training split's statistics normalise the model's inputs; frames give only their size (no copy of them)
+        model = make_model(suite, {k: data[k][:1] if k in IMAGE_KEYS else data[k][train_idx] for k in data},
+                           d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
                            arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8))
     except ValueError as e:
@@ -272,7 +277,7 @@ def main(argv=None):
     g = torch.Generator().manual_seed(a.seed)
     # float16 gradients underflow without loss scaling (CUDA); a disabled scaler is a no-op
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16 and device.type == "cuda")
-    print(f"{len(demos)} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
+    print(f"{n_demos} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
           f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
           f"torch threads {torch.get_num_threads()}, arch {a.arch}, {a.device} {a.dtype}")
     hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
@@ -287,7 +292,7 @@ def main(argv=None):
     def record(partial: bool) -> dict:
         return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)",
                 "data": str(data_path),
-                "n_demos": len(demos), "val_share": a.val_share, "val_demos": val_demos.tolist(), "seed": a.seed,
+                "n_demos": n_demos, "val_share": a.val_share, "val_demos": val_demos.tolist(), "seed": a.seed,
                 "git_rev": git_rev(),
                 "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
                 "hyper": hyper, "history": history,
