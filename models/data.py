@@ -48,6 +48,40 @@ def build_samples(demos: list[dict], chunk: int, instr_tok: InstructionTokenizer
     return {k: (np.array(v) if k == "task" else np.concatenate(v)) for k, v in out.items()}
 
 
+def load_samples(path, chunk: int, instr_tok: InstructionTokenizer, obs_keys) -> tuple[dict, int]:
+    """build_samples of the demonstrations in `path` (one file or comma-separated files) -> (samples, demos). Camera
+    frames are read from the files straight into one preallocated array per key, not loaded per demo and then
+    concatenated: at 128 px with the wrist camera that copy alone was 13.5 GB for 556 demonstrations."""
+    import h5py
+    from suites.collect import load_demos
+    frames = [k for k in obs_keys if k in IMAGE_KEYS]
+    demos = load_demos(path, obs_keys=[k for k in obs_keys if k not in IMAGE_KEYS])
+    data = build_samples(demos, chunk, instr_tok, [k for k in obs_keys if k not in IMAGE_KEYS])
+    if not frames:
+        return data, len(demos)
+    lengths = [len(d["actions"]) for d in demos]
+    ends = np.cumsum(lengths)
+    out, handles = {}, {}
+    try:
+        for d, end, T in zip(demos, ends, lengths):
+            f = handles.get(d["file"]) or handles.setdefault(d["file"], h5py.File(d["file"], "r"))
+            obs = f["data"][d["name"]]["obs"]
+            for k in frames:
+                if k not in obs:
+                    raise KeyError(f"demo {d['name']} of {d['file']} has no observation {k!r}; it has {sorted(obs)}")
+                ds = obs[k]
+                if ds.shape[0] != T:
+                    raise ValueError(f"demo {d['name']} of {d['file']}: {ds.shape[0]} {k} frames for {T} actions")
+                if k not in out:
+                    out[k] = np.empty((int(ends[-1]), *ds.shape[1:]), dtype=ds.dtype)
+                ds.read_direct(out[k], dest_sel=np.s_[end - T:end])
+    finally:
+        for f in handles.values():
+            f.close()
+    data.update(out)
+    return data, len(demos)
+
+
 def pad_features(x: np.ndarray, width: int) -> np.ndarray:
     """Zero-pad the last axis to `width` (multi-task state vectors: each task lists its own objects)."""
     x = np.asarray(x)

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from suites.cli import Parser, command, int_at_least, number_in, refusing
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .data import action_tokens, build_samples, to_prefix, tokens_to_actions
+from .data import action_tokens, load_samples, to_prefix, tokens_to_actions
 from .device import add_device_args, check_device, model_device
 from .train import evaluate, git_rev, load_train_state, save_train_state, split_demos
 
@@ -358,7 +358,6 @@ def main(argv=None):
     if a.threads:
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
-    from suites.collect import load_demos
     from .checks import check_distill
     teacher_path = teacher_folder(a.suite, a.teacher or "teacher")
     traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
@@ -367,9 +366,8 @@ def main(argv=None):
     # every path and option checked before any work; the teacher loaded there is the one used
     teacher, atok, itok, tcfg = check_distill(a, teacher_path, traj_path, out, state_path)
     teacher = teacher.to(device)
-    demos = load_demos(a.data or f"data/{a.suite}_demos.hdf5")   # one file or comma-separated files
     obs_keys = tuple(tcfg["record"]["hyper"]["obs_keys"])
-    data = build_samples(demos, teacher.cfg.chunk, itok, obs_keys)
+    data, _ = load_samples(a.data or f"data/{a.suite}_demos.hdf5", teacher.cfg.chunk, itok, obs_keys)
     train_idx, val_idx = split_samples(data, tcfg["record"], a.every)
     gt = action_tokens(atok, data["actions"])
     states_path = None

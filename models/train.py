@@ -20,7 +20,7 @@ from tqdm import tqdm
 from suites.cli import Parser, Refused, command, int_at_least, number_in, refusing
 
 from .checkpoint import save_checkpoint
-from .data import IMAGE_KEYS, action_tokens, build_samples, object_stats, random_shift, to_prefix
+from .data import IMAGE_KEYS, action_tokens, load_samples, object_stats, random_shift, to_prefix
 from .device import add_device_args, check_device
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 from .transformer import ModelConfig, TokenModel
@@ -187,7 +187,6 @@ def main(argv=None):
         raise SystemExit(f"error: {e}") from None
 
     from suites import get_suite
-    from suites.collect import load_demos
     from .checks import check_train
     with refusing():
         suite = get_suite(a.suite)
@@ -233,14 +232,11 @@ def main(argv=None):
     aux = d.get("aux_objects")
     # the probe's target is read from the demonstrations beside the model's own perception keys
     load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
-    demos = load_demos(data_path, obs_keys=load_keys)      # only what is trained on: camera frames are GBs
     try:
-        data = build_samples(demos, d["chunk"], instr_tok, load_keys)
+        data, n_demos = load_samples(data_path, d["chunk"], instr_tok, load_keys)
     except KeyError as e:
         raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
                       "with --aux-objects)") from None
-    n_demos = len(demos)
-    del demos                # the samples hold a copy of every array: keeping both would double the frames' memory
     val_demos = split_demos(n_demos, a.val_share, a.seed)
     is_val = np.isin(data["demo"], val_demos)
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]

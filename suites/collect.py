@@ -413,7 +413,8 @@ def load_demos(path: str | os.PathLike | list, tasks: Iterable[str] | None = Non
             obs = {k: og[k][()] for k in og.keys() if keys is None or k in keys}
             seed = g.attrs.get("seed")
             succ = g.attrs.get("success")
-            out.append({"name": name, "obs": obs, "actions": np.asarray(g["actions"][()], dtype=np.float32),
+            out.append({"name": name, "file": str(path), "obs": obs,
+                        "actions": np.asarray(g["actions"][()], dtype=np.float32),
                         "task": task, "instruction": _attr_str(g.attrs.get("instruction", default_instr)),
                         "seed": int(seed) if seed is not None else None,
                         "success": bool(succ) if succ is not None else None})
