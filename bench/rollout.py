@@ -42,6 +42,12 @@ class Episode:
     def begin(self) -> None:
         self.obs, _ = self.env.reset(seed=self.seed)
         self.policy.reset(self.task, self.seed)
+        if self._render_stats() is not None:
+            self._render_stats()(reset=True)
+
+    def _render_stats(self):
+        """The env's frame counter (suites whose env renders camera frames on demand), or None."""
+        return getattr(getattr(self.env, "unwrapped", self.env), "render_stats", None)
 
     def restart_clock(self) -> None:
         """After warm-up calls on this episode's first observation: the policy's state and the clock start again."""
@@ -87,7 +93,8 @@ class Episode:
             self.trace.close(self.success, self.error)
         return {"success": bool(self.success), "subgoals": int(self.subgoals), "n_subgoals": self.task.n_subgoals,
                 "steps": self.steps, "wall_s": wall, "loop_hz": self.steps / wall if wall > 0 else np.nan,
-                "error": self.error, **self.calib}, self.decodes
+                "error": self.error, **self.calib,
+                **(self._render_stats()() if self._render_stats() is not None else {})}, self.decodes
 
 
 def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None = None,

@@ -82,6 +82,21 @@ def load_samples(path, chunk: int, instr_tok: InstructionTokenizer, obs_keys) ->
     return data, len(demos)
 
 
+def render_record(path) -> dict:
+    """Per demonstration file: how its camera frames were rendered (frame size, wrist camera, the renderer's
+    settings and median ms per frame where the collection recorded them), for a camera checkpoint's record."""
+    import json
+
+    import h5py
+    out = {}
+    for q in [q for q in str(path).split(",") if q]:
+        with h5py.File(q, "r") as f:
+            a = f["data"].attrs
+            out[q] = {k: (json.loads(a[k]) if k in ("render", "render_ms") else a[k].item())
+                      for k in ("image_size", "wrist", "render", "render_ms") if k in a}
+    return out
+
+
 def pad_features(x: np.ndarray, width: int) -> np.ndarray:
     """Zero-pad the last axis to `width` (multi-task state vectors: each task lists its own objects)."""
     x = np.asarray(x)

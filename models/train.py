@@ -20,7 +20,7 @@ from tqdm import tqdm
 from suites.cli import Parser, Refused, command, int_at_least, number_in, refusing
 
 from .checkpoint import save_checkpoint
-from .data import IMAGE_KEYS, action_tokens, load_samples, object_stats, random_shift, to_prefix
+from .data import IMAGE_KEYS, action_tokens, load_samples, object_stats, random_shift, render_record, to_prefix
 from .device import add_device_args, check_device
 from .tokenizers import ActionTokenizer, InstructionTokenizer
 from .transformer import ModelConfig, TokenModel
@@ -237,6 +237,7 @@ def main(argv=None):
     except KeyError as e:
         raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
                       "with --aux-objects)") from None
+    render = render_record(data_path) if set(IMAGE_KEYS) & set(d["obs_keys"]) else None
     val_demos = split_demos(n_demos, a.val_share, a.seed)
     is_val = np.isin(data["demo"], val_demos)
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
@@ -293,6 +294,7 @@ def main(argv=None):
                 "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
                 "hyper": hyper, "history": history,
                 **({"init_from": init_record} if init_record else {}),
+                **({"render": render} if render else {}),
                 **({"partial": f"step {history[-1]['step'] if history else 0} of {d['steps']}"} if partial else {})}
 
     bar = tqdm(range(start, d["steps"]), desc=f"train {a.suite}", mininterval=2, initial=start, total=d["steps"])

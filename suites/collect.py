@@ -287,6 +287,8 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                 continue
             cam = {k: v for k, v in (("image_size", image_size), ("wrist", wrist)) if v}
             env = task.make_env(use_image=False) if not images else task.make_env(**cam)
+            if images and hasattr(env, "render_settings"):        # what the frames are made of, for the checkpoint
+                data.attrs["render"] = json.dumps(env.render_settings)
             expert = task.make_expert()
             try:
                 while have[tname] < n_demos and s["attempts"] < max_attempts:
@@ -311,6 +313,10 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                     f.flush()   # a kill loses at most the current episode
                     bar.set_postfix_str(f"{tname} {have[tname]}/{s['attempts']}", refresh=False)
             finally:
+                if images and hasattr(env, "render_stats") and env.render_stats()["frames"]:
+                    # median ms per frame (every camera) of this task's rendering in this collection call
+                    ms = json.loads(data.attrs.get("render_ms", "{}"))
+                    data.attrs["render_ms"] = json.dumps({**ms, tname: round(env.render_stats()["render_ms"], 2)})
                 env.close()
         bar.close()
         finalize(f, stats)

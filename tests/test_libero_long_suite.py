@@ -403,6 +403,17 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     assert not np.array_equal(demo["image"], demo["wrist_image"])
     with h5py.File(out, "r") as f:
         assert f["data"].attrs["image_size"] == 32 and f["data"].attrs["wrist"]
+        render = json.loads(f["data"].attrs["render"])
+        assert render["image_size"] == 32 and render["wrist_camera"] == "robot0_eye_in_hand"
+        assert render["geom_groups"] == [0] and json.loads(f["data"].attrs["render_ms"])[name] > 0
+    # training's loader reads frames straight into one array per key: the same samples as per-demo loading
+    from models.data import build_samples, load_samples
+    from models.tokenizers import InstructionTokenizer
+    keys, itok = ("image", "wrist_image", "proprio"), InstructionTokenizer(max_len=16)
+    direct, n = load_samples(f"{out},{out}", 4, itok, keys)
+    per_demo = build_samples(load_demos(f"{out},{out}"), 4, itok, keys)
+    assert n == 2 and direct.keys() == per_demo.keys()
+    assert all(np.array_equal(direct[k], per_demo[k]) for k in direct)
     with pytest.raises(ValueError, match="holds 32 px frames; valid: --image-size 32"):
         collect("libero_long", [name], 2, out, progress=False, image_size=64, wrist=True)
     with pytest.raises(ValueError, match="with the wrist camera; valid: --wrist to resume"):
@@ -412,7 +423,7 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     ck = tmp_path / "cam"
     train.main(["--suite", "libero_long", "--data", str(out), "--out", str(ck), "--d-model", "32", "--layers", "1",
                 "--heads", "2", "--batch", "8", "--steps", "3", "--eval-every", "3", "--save-every", "0",
-                "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2",
+                "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2", "--patch", "16",
                 "--obs", "image,wrist_image,proprio", "--aux-objects", "0.5"])
     cfg = json.loads((ck / "config.json").read_text())
     assert cfg["record"]["hyper"]["aux_objects"] == 0.5 and "aux_objects_loss" in cfg["record"]["history"][-1]
@@ -427,6 +438,8 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     a, b = load_file(str(tmp_path / "full/model.safetensors")), load_file(str(tmp_path / "resumed/model.safetensors"))
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a) and not any("probe" in k for k in a)
     assert (cfg["model"]["image_size"], cfg["model"]["wrist_size"], cfg["model"]["image_encoder"]) == (32, 32, "conv")
+    assert cfg["model"]["patch"] == cfg["record"]["hyper"]["patch"] == 16
+    assert cfg["record"]["render"][str(out)]["render"] == render          # the checkpoint says how its frames were made
     assert cfg["record"]["hyper"]["aug_shift"] == 2
     model, atok, itok, _ = load_checkpoint(ck)
     policy = TokenPolicy(model, atok, itok, "jacobi")
@@ -437,6 +450,10 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
         policy.reset(task)
         assert policy.env_kwargs == {"image_size": 32, "wrist": True}
         assert obs["image"].shape == obs["wrist_image"].shape == (32, 32, 3) and policy.act(obs).shape[-1] == 7
+        from bench.rollout import run_episode
+        row, decodes = run_episode(env, policy, task, seed=1, max_steps=6)
+        # the run records the frames rendered and their median cost: two cameras at each of the 2 decodes
+        assert row["frames"] == 2 * len(decodes) == 4 and row["render_ms"] > 0
     finally:
         env.close()
     assert train.main(["--suite", "libero_long", "--config", "objects", "--data", str(out), "--out",

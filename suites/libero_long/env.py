@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import atexit
 import logging
+import time
 import weakref
 
 import gymnasium as gym
@@ -143,6 +144,7 @@ class LiberoLongEnv(gym.Env):
         if full_mesh:
             self._vopt.geomgroup[1] = 1
         self._tick = 0
+        self._render_ms: list[float] = []          # wall ms of each frame rendered (render_stats)
         self._scratch = mujoco.MjData(self._m)     # for rendering observations of past states
         self._fixture_poses = (np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros((0, 4)))
         self._t = 0
@@ -269,9 +271,33 @@ class LiberoLongEnv(gym.Env):
         finally:
             m.body_pos[ids], m.body_quat[ids] = live
 
+    @property
+    def render_settings(self) -> dict:
+        """What a camera policy's frames are made of (recorded with its demonstrations, checkpoint and runs)."""
+        return {"image_size": self.image_size, "camera": self._camera,
+                "wrist_camera": WRIST_CAMERA if self.wrist else None,
+                "geom_groups": [g for g in range(len(self._vopt.geomgroup)) if self._vopt.geomgroup[g]],
+                "agentview": {"pos": AGENTVIEW_POS, "lookat": AGENTVIEW_LOOKAT, "fovy": AGENTVIEW_FOVY}
+                if self._camera == "agentview" else None, "renderer": f"mujoco {mujoco.__version__}"}
+
+    def render_stats(self, reset: bool = False) -> dict:
+        """Frames rendered (every camera) since the last reset of the counts and their median ms per frame."""
+        ms = self._render_ms
+        out = {"frames": len(ms), "render_ms": float(np.median(ms)) if ms else None}
+        if reset:
+            self._render_ms = []
+        return out
+
     def render_obs_image(self, qpos=None, camera: str | None = None) -> np.ndarray:
         """Agent-view (or `camera`'s) RGB uint8 (H, W, 3) of the current simulator state (or of configuration
         `qpos`)."""
+        t0 = time.perf_counter()
+        try:
+            return self._render(qpos, camera)
+        finally:
+            self._render_ms.append(1e3 * (time.perf_counter() - t0))
+
+    def _render(self, qpos, camera):
         self._scratch.qpos[:] = self._d.qpos if qpos is None else qpos
         mujoco.mj_forward(self._m, self._scratch)
         if self._renderer is None:
