@@ -133,6 +133,8 @@ _SPEC = re.compile(r"^(?P<dec>[a-z_]+)(?:\((?P<opts>[^)]*)\))?(?:@(?P<model>.+))
 
 
 def _value(v: str):
+    if v.lower() in ("true", "false"):          # boolean options (token_reuse(exact=true)); labels print True
+        return v.lower() == "true"
     for cast in (int, float):
         try:
             return cast(v)

@@ -133,3 +133,11 @@ def test_bad_uses_are_refused():
         m.prefill_reuse(pre, cache, torch.tensor([3]))
     with pytest.raises(ValueError, match="reference holds 1 batch rows, the prefix 2"):
         m.prefill_reuse(random_prefix(m.cfg, 2, 0), cache, torch.tensor([m.cfg.prefix_len - 1]))
+
+
+def test_method_labels_with_a_boolean_option_round_trip():
+    from bench.methods import parse_method
+    m = parse_method("libero_long", "token_reuse(exact=true)@teacher_pixels")
+    assert m.opts == {"exact": True} and parse_method("libero_long", m.label) == m
+    with pytest.raises(ValueError, match="option exact='yes' must be bool; valid: true or false"):
+        parse_method("libero_long", "token_reuse(exact=yes)@teacher_pixels")

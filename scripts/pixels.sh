@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Issue 27: a LIBERO-Long-like policy that sees only pixels (agent view + wrist camera at 128 px), proprioception and
+# the instruction, then every decoder and the visual-token methods on its image tokens. Every step resumes if
+# interrupted (collection, training, runs).
+#   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean per task (50 for the first two tasks of
+#                  each half, collected before the count was lowered) and 20 DART per task, two processes on disjoint
+#                  task halves (about 35 min on a 2-core AMD EPYC; 556 demonstrations, 137 k frames per camera)
+#   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
+#                  object-pose probe as a training-only loss (weight 1), 4,000 steps of batch 64 at two threads
+#                  (about 70 min alone on that machine; 13.5 GB of frames in memory)
+#   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
+#   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired)
+set -euo pipefail
+STAGE=${STAGE:?STAGE: collect | train | eval | methods}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+T1=can_and_milk_in_bin,cube_and_lemon_on_plate,stack_red_on_green_and_bread_in_bin,stack_three_cubes,open_drawer_and_put_cube_in
+T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_can_on_plate,bread_on_plate_and_milk_in_bin,red_cube_on_plate_and_blue_on_red
+D=data/libero_long_cam128_wrist
+DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
+OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
+M=$(basename "$OUT")
+case $STAGE in
+  collect)
+    cam="--suite libero_long --image-size 128 --wrist --no-progress"
+    dart="--seed-offset 1000 --noise 0.3,0.3,0.3,0,0,0.1,0"
+    ( python -m suites.collect $cam --demos 30 --tasks $T1 --out $D"_a.hdf5" &&
+      python -m suites.collect $cam --demos 20 --tasks $T1 $dart --out $D"_dart_a.hdf5" ) &
+    ( python -m suites.collect $cam --demos 30 --tasks $T2 --out $D"_b.hdf5" &&
+      python -m suites.collect $cam --demos 20 --tasks $T2 $dart --out $D"_dart_b.hdf5" ) &
+    wait ;;
+  train)
+    python -m models.train --suite libero_long --data "$DATA" --obs image,wrist_image,proprio --image-encoder conv \
+      --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr 1e-3 --threads 2 \
+      --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${RESUME:+--resume} ;;
+  eval)
+    python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
+      --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
+  methods)
+    FIRST=${FIRST:-50}; EPISODES=${EPISODES:-10}
+    python -m bench.run --suite libero_long --episodes $EPISODES --first-episode $FIRST --workers 2 --check-ar \
+      --out results/libero_long/${M}_methods_ep${FIRST}_$((FIRST + EPISODES - 1)) ${RESUME:+--resume} --methods \
+      "ar@$M" "jacobi@$M" "early_exit(sigma=8)@$M" "early_exit(sigma=4)@$M" "early_exit(sigma=2)@$M" \
+      "early_exit(sigma=1)@$M" "fastv(k=1,ratio=0.25)@$M" "fastv(k=1,ratio=0.5)@$M" "fastv(k=1,ratio=0.75)@$M" \
+      "fastv(k=2,ratio=0.25)@$M" "fastv(k=2,ratio=0.5)@$M" "fastv(k=2,ratio=0.75)@$M" \
+      "token_reuse(exact=True)@$M" "token_reuse(threshold=0.0)@$M" "token_reuse(threshold=2.0)@$M" \
+      "token_reuse(threshold=8.0)@$M" ;;
+  *) echo "STAGE: collect | train | eval | methods, not $STAGE" >&2; exit 2 ;;
+esac
