@@ -42,8 +42,9 @@ class Episode:
     def begin(self) -> None:
         self.obs, _ = self.env.reset(seed=self.seed)
         self.policy.reset(self.task, self.seed)
-        if self._render_stats() is not None:
-            self._render_stats()(reset=True)
+        stats = self._render_stats()
+        if stats is not None:
+            stats(reset=True)
 
     def _render_stats(self):
         """The env's frame counter (suites whose env renders camera frames on demand), or None."""
@@ -91,10 +92,11 @@ class Episode:
         wall = time.perf_counter() - self.t0
         if self.trace is not None:
             self.trace.close(self.success, self.error)
+        stats = self._render_stats()
         return {"success": bool(self.success), "subgoals": int(self.subgoals), "n_subgoals": self.task.n_subgoals,
                 "steps": self.steps, "wall_s": wall, "loop_hz": self.steps / wall if wall > 0 else np.nan,
                 "error": self.error, **self.calib,
-                **(self._render_stats()() if self._render_stats() is not None else {})}, self.decodes
+                **(stats() if stats is not None else {})}, self.decodes
 
 
 def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None = None,

@@ -64,8 +64,9 @@ def load_samples(path, chunk: int, instr_tok: InstructionTokenizer, obs_keys) ->
     out, handles = {}, {}
     try:
         for d, end, T in zip(demos, ends, lengths):
-            f = handles.get(d["file"]) or handles.setdefault(d["file"], h5py.File(d["file"], "r"))
-            obs = f["data"][d["name"]]["obs"]
+            if d["file"] not in handles:
+                handles[d["file"]] = h5py.File(d["file"], "r")
+            obs = handles[d["file"]]["data"][d["name"]]["obs"]
             for k in frames:
                 if k not in obs:
                     raise KeyError(f"demo {d['name']} of {d['file']} has no observation {k!r}; it has {sorted(obs)}")

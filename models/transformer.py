@@ -145,9 +145,10 @@ class Block(nn.Module):
         self.dropout = cfg.dropout
 
     def forward(self, x, cache: KVCache | None, layer: int, start: int, want_last_attn: bool = False,
-                rows: torch.Tensor | None = None):
-        """`rows` (T,) sorted: x holds those scattered positions (token reuse, TokenModel.prefill_reuse); their keys
-        and values are written in place and each attends to every cached row up to its own position."""
+                rows: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """`rows` = (positions (T,), mask (T, S)): x holds those scattered prefix positions (token reuse,
+        TokenModel.prefill_reuse); their keys and values are written in place and the mask lets each attend to every
+        cached row up to its own position."""
         # F.* on the modules' own parameters rather than module calls: the same kernels (bit-identical), without
         # nn.Module.__call__'s bookkeeping, which is a visible share of a 1-token step of a model this small
         B, T, D = x.shape
@@ -155,9 +156,10 @@ class Block(nn.Module):
         h = F.layer_norm(x, ln1.normalized_shape, ln1.weight, ln1.bias, ln1.eps)
         q, k, v = F.linear(h, self.qkv.weight, self.qkv.bias).view(B, T, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
         if rows is not None:
-            cache.k[layer][:, :, rows] = k
-            cache.v[layer][:, :, rows] = v
-            S = int(rows[-1]) + 1
+            pos, mask = rows
+            cache.k[layer][:, :, pos] = k
+            cache.v[layer][:, :, pos] = v
+            S = mask.shape[1]
             keys, vals, p0 = cache.k[layer][:, :, :S], cache.v[layer][:, :, :S], -1
         elif cache is None:                                # training: one causal pass, no cache
             keys, vals, p0 = k, v, 0
@@ -167,7 +169,7 @@ class Block(nn.Module):
             cache.v[layer][:, :, p0:p0 + T] = v
             keys, vals = cache.k[layer][:, :, :p0 + T], cache.v[layer][:, :, :p0 + T]
         if rows is not None:
-            mask, causal = torch.arange(keys.shape[2], device=x.device)[None] <= rows[:, None], False
+            causal = False
         elif T == 1:
             mask, causal = None, False
         elif p0 == 0:
@@ -332,8 +334,8 @@ class TokenModel(nn.Module):
         earlier call. -> (logits at the last prefix position (B, V), a new cache; `reference` is left unchanged)."""
         c, P = self.cfg, self.cfg.prefix_len
         rows = torch.as_tensor(rows, dtype=torch.long, device=self.pos_emb.weight.device)
-        if rows.ndim != 1 or not len(rows) or int(rows[-1]) != P - 1 or (len(rows) > 1 and bool((rows.diff() <= 0).any())) \
-                or int(rows[0]) < 0:
+        ordered = rows.ndim == 1 and len(rows) and not bool((rows.diff() <= 0).any())
+        if not ordered or int(rows[0]) < 0 or int(rows[-1]) != P - 1:
             raise ValueError(f"rows must be sorted distinct prefix positions ending at the last one ({P - 1}); "
                              f"got {rows.tolist()}")
         if reference.prefix_len != P or any(reference.offset):
@@ -348,8 +350,9 @@ class TokenModel(nn.Module):
             cache.k[i][:, :, :P] = reference.k[i][:, :, :P]
             cache.v[i][:, :, :P] = reference.v[i][:, :, :P]
         x = x[:, rows]
+        mask = torch.arange(P, device=rows.device)[None] <= rows[:, None]      # causal by position, once per call
         for i, blk in enumerate(self.blocks):
-            x, _ = blk(x, cache, i, 0, rows=rows)
+            x, _ = blk(x, cache, i, 0, rows=(rows, mask))
         cache.length = cache.prefix_len = P
         return self.head(self.ln_f(x[:, -1])), cache
 

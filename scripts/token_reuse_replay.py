@@ -58,7 +58,7 @@ for i in rec["val_demos"][:n_demos]:
             for s in range(len(pols)):
                 rows[s]["agree"].append(float(np.mean(toks[s] == toks[0])))
                 rows[s]["chunk_equal"].append(bool(np.array_equal(toks[s], toks[0])))
-lines = [f"Token reuse replayed on {n_demos} held-out demonstrations of `{ck}` ({sum(len(r) for r in [rows[0]['agree']])} "
+lines = [f"Token reuse replayed on {n_demos} held-out demonstrations of `{ck}` ({len(rows[0]['agree'])} "
          f"calls after each demonstration's first; calls every {chunk} steps; {n_tok} camera tokens; 1 torch thread)",
          "", "| setting | camera tokens reused (mean) | agreement with AR (tokens) | chunks equal to AR's | "
          "prefill ms (median) | call ms (median) |", "|---|---|---|---|---|---|"]

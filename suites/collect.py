@@ -313,10 +313,11 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                     f.flush()   # a kill loses at most the current episode
                     bar.set_postfix_str(f"{tname} {have[tname]}/{s['attempts']}", refresh=False)
             finally:
-                if images and hasattr(env, "render_stats") and env.render_stats()["frames"]:
+                rs = env.render_stats() if images and hasattr(env, "render_stats") else {}
+                if rs.get("frames"):
                     # median ms per frame (every camera) of this task's rendering in this collection call
                     ms = json.loads(data.attrs.get("render_ms", "{}"))
-                    data.attrs["render_ms"] = json.dumps({**ms, tname: round(env.render_stats()["render_ms"], 2)})
+                    data.attrs["render_ms"] = json.dumps({**ms, tname: round(rs["render_ms"], 2)})
                 env.close()
         bar.close()
         finalize(f, stats)
