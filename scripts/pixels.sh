@@ -7,7 +7,9 @@
 #                  task halves (about 35 min on a 2-core AMD EPYC; 556 demonstrations, 137 k frames per camera)
 #   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
 #                  object-pose probe as a training-only loss (weight 1), 4,000 steps of batch 64 at two threads
-#                  (about 70 min alone on that machine; 13.5 GB of frames in memory)
+#                  (about 70 min alone on that machine; 13.5 GB of frames in memory). A continuation from it:
+#                  INIT=models/checkpoints/libero_long/teacher_pixels LR=5e-4 OUT=models/checkpoints/libero_long/teacher_pixels_long
+#                  (a fresh one-cycle schedule at the lower peak; the object-pose probe starts again, see models/aux_objects.py)
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired)
 set -euo pipefail
@@ -30,8 +32,8 @@ case $STAGE in
     wait ;;
   train)
     python -m models.train --suite libero_long --data "$DATA" --obs image,wrist_image,proprio --image-encoder conv \
-      --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr 1e-3 --threads 2 \
-      --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${RESUME:+--resume} ;;
+      --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr ${LR:-1e-3} --threads 2 \
+      --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${INIT:+--init "$INIT"} ${RESUME:+--resume} ;;
   eval)
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
       --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
