@@ -11,7 +11,8 @@
 #                  INIT=models/checkpoints/libero_long/teacher_pixels LR=5e-4 OUT=models/checkpoints/libero_long/teacher_pixels_long
 #                  (a fresh one-cycle schedule at the lower peak; the object-pose probe starts again, see models/aux_objects.py)
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
-#   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired)
+#   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
+#                  TASKS=a,b to run only those tasks)
 set -euo pipefail
 STAGE=${STAGE:?STAGE: collect | train | eval | methods}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -38,8 +39,9 @@ case $STAGE in
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
       --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
   methods)
-    FIRST=${FIRST:-50}; EPISODES=${EPISODES:-10}
+    FIRST=${FIRST:-40}; EPISODES=${EPISODES:-10}   # the suite has 50 fixed initial states (0-49)
     python -m bench.run --suite libero_long --episodes $EPISODES --first-episode $FIRST --workers 2 --check-ar \
+      ${TASKS:+--tasks $TASKS} \
       --out results/libero_long/${M}_methods_ep${FIRST}_$((FIRST + EPISODES - 1)) ${RESUME:+--resume} --methods \
       "ar@$M" "jacobi@$M" "early_exit(sigma=8)@$M" "early_exit(sigma=4)@$M" "early_exit(sigma=2)@$M" \
       "early_exit(sigma=1)@$M" "fastv(k=1,ratio=0.25)@$M" "fastv(k=1,ratio=0.5)@$M" "fastv(k=1,ratio=0.75)@$M" \
