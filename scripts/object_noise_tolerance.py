@@ -56,33 +56,33 @@ class NoisyObjects:
         return self.policy.act({**obs, "objects": rows})
 
 
-def _run(job):
-    sigma_cm, mode, model, task_name, episode = job
+_W: dict = {}      # per worker process: the suite, the policy (built once), environments by task
+
+
+def _init_worker(model: str) -> None:
     import torch
     torch.set_num_threads(1)
-    from bench.methods import checkpoint_path
-    from bench.policy import TokenPolicy
-    from bench.rollout import run_episode
-    from models.checkpoint import load_checkpoint
+    from bench.methods import parse_method
+    from bench.worker import build_policy
     from suites import get_suite
-    g = _run.__dict__
-    if "suite" not in g:
-        g["suite"] = get_suite("libero_long")
-        g["envs"], g["policy"] = {}, None
-    suite = g["suite"]
-    if g["policy"] is None:
-        m, atok, itok, _ = load_checkpoint(checkpoint_path("libero_long", model), suite="libero_long",
-                                           action_dim=suite.action_dim)
-        g["policy"] = TokenPolicy(m, atok, itok, "ar")
+    suite = get_suite("libero_long")
+    _W.update(suite=suite, envs={},
+              policy=build_policy(parse_method("libero_long", f"ar@{model}"), suite, check_ar=False, seed=0))
+
+
+def _run(job):
+    from bench.rollout import run_episode
+    sigma_cm, mode, model, task_name, episode = job
+    suite, envs = _W["suite"], _W["envs"]
     task = suite.task(task_name)
-    if task_name not in g["envs"]:
-        g["envs"][task_name] = task.make_env()
+    if task_name not in envs:
+        envs[task_name] = task.make_env()
     seed = suite.seed(task_name, "eval", episode)
-    policy = NoisyObjects(g["policy"], sigma_cm / 100.0, mode) if sigma_cm > 0 else g["policy"]
-    ep, _ = run_episode(g["envs"][task_name], policy, task, seed, warmup_calls=0)
+    policy = NoisyObjects(_W["policy"], sigma_cm / 100.0, mode) if sigma_cm > 0 else _W["policy"]
+    ep, _ = run_episode(envs[task_name], policy, task, seed, warmup_calls=0)
     return {"sigma_cm": sigma_cm, "mode": mode, "model": model, "task": task_name, "episode": episode, "seed": seed,
             "success": int(ep["success"]), "subgoals": ep["subgoals"], "steps": ep["steps"],
-            "error": (ep["error"] or "").splitlines()[0] if ep["error"] else ""}
+            "error": ep["error"].splitlines()[0] if ep["error"] else ""}
 
 
 def main(argv=None) -> int:
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
             if (s, a.mode, a.model, t, e) not in done]
     fields = ["sigma_cm", "mode", "model", "task", "episode", "seed", "success", "subgoals", "steps", "error"]
     new = not os.path.exists(path)
-    with open(path, "a", newline="") as f, Pool(a.workers) as pool:
+    with open(path, "a", newline="") as f, Pool(a.workers, _init_worker, (a.model,)) as pool:
         w = csv.DictWriter(f, fieldnames=fields)
         if new:
             w.writeheader()
