@@ -53,14 +53,18 @@ class TokenPolicy:
         self.options = self.decoder.resolve(model, **(options or {}))
         self.check_ar, self.seed, self.execute = check_ar, seed, execute
         self.name = name or decoder
-        self.needs_image = bool(model.cfg.image_size)
         c = model.cfg
-        # the frames the model was trained on: the runner builds this policy's environments to render them
-        wrist = c.wrist_size
-        self.env_kwargs = {**({"image_size": c.image_size} if c.image_size else {}),
-                           **({"wrist": True} if wrist else {})}
-        self.keys = [k for k, on in (("state", c.state_dim), ("objects", c.object_slots), ("proprio", c.proprio_dim),
-                                     ("image", c.image_size), ("wrist_image", wrist)) if on]
+        # the frames the model reads (image tokens, perception stage): the runner builds its environments to render them
+        frames = getattr(c, "frames", None)
+        frames = frames if frames is not None else {k: s for k, s in (("image", c.image_size),
+                                                                      ("wrist_image", c.wrist_size)) if s}
+        self.needs_image = bool(frames)
+        self.env_kwargs = {**({"image_size": frames["image"]} if frames else {}),
+                           **({"wrist": True} if "wrist_image" in frames else {})}
+        perceived = bool(getattr(c, "perceive", None))       # object rows from the frames, not from obs
+        self.keys = [k for k, on in (("state", c.state_dim), ("objects", c.object_slots and not perceived),
+                                     ("proprio", c.proprio_dim), ("image", "image" in frames),
+                                     ("wrist_image", "wrist_image" in frames)) if on]
         # (key, width to zero-pad to as in training (models/data.py) or 0, numpy dtype): worked out once, not per call
         self._inputs = [(k, {"state": c.state_dim, "proprio": c.proprio_dim}.get(k, 0),
                          np.uint8 if k in IMAGE_KEYS else np.float32) for k in self.keys]

@@ -165,6 +165,8 @@ def main(argv=None):
     ap.add_argument("--aux-objects", type=number_in(0, lo_open=True),
                     help="weight of a training-only loss that predicts every object's pose (obs objects) from the "
                          "image tokens (models/aux_objects.py; the shipped policy still sees pixels only)")
+    ap.add_argument("--perceive", help="a perception stage (models/perception.py) that fills the object rows from the "
+                                       "frames, frozen: the policy reads pixels, trained on the rows it will see")
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
                                    "normalisation (e.g. to continue on more demonstrations); the model config must match")
     ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
@@ -218,6 +220,10 @@ def main(argv=None):
                 raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
                               f"{','.join(d['obs_keys'])})", "--obs with image")
             d[k] = getattr(a, k)
+    if a.perceive:
+        if "objects" not in d["obs_keys"]:
+            raise Refused("--perceive fills the object rows, and this run reads none", "--obs with objects")
+        d["perceive"] = str(a.perceive)
     if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
     if a.threads:
@@ -232,12 +238,18 @@ def main(argv=None):
     aux = d.get("aux_objects")
     # the probe's target is read from the demonstrations beside the model's own perception keys
     load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
+    stage = None
+    if a.perceive:             # its frames are loaded beside the model's keys, for the stage to read
+        from .perception import load_perception
+        with refusing("--perceive: "):
+            stage = load_perception(a.perceive)
+        load_keys += tuple(k for k in IMAGE_KEYS if k not in load_keys)
     try:
         data, n_demos = load_samples(data_path, d["chunk"], instr_tok, load_keys)
     except KeyError as e:
         raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
                       "with --aux-objects)") from None
-    render = render_record(data_path) if set(IMAGE_KEYS) & set(d["obs_keys"]) else None
+    render = render_record(data_path) if set(IMAGE_KEYS) & set(load_keys) else None
     val_demos = split_demos(n_demos, a.val_share, a.seed)
     is_val = np.isin(data["demo"], val_demos)
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
@@ -253,6 +265,9 @@ def main(argv=None):
                            d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
                            arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8))
+        if stage is not None:
+            from .perception import with_perception
+            model = with_perception(model, stage, instr_tok)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     init_record = None

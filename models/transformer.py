@@ -58,6 +58,9 @@ class ModelConfig:
     # the action executed just before this chunk joins the proprio token: a scripted expert's phase (waiting for the
     # gripper, which way it was turning) is not in the current observation, but it is in what the robot just did
     prev_action: bool = False
+    # a perception stage inside the model (models/perception.py, its config): the object rows come from the agent
+    # view and wrist frames instead of obs["objects"], so a policy that reads objects runs on pixels alone
+    perceive: dict | None = None
     suite: str = ""
 
     @property
@@ -69,6 +72,13 @@ class ModelConfig:
         if not self.state_dim:
             return 0
         return self.state_tokens if self.state_encoder == "mlp" else math.ceil(self.state_dim / self.state_chunk)
+
+    @property
+    def frames(self) -> dict[str, int]:
+        """The camera frames the model reads, by observation key: for its image tokens and its perception stage."""
+        p = self.perceive or {}
+        return {k: s for k, s in (("image", self.image_size or p.get("image_size", 0)),
+                                  ("wrist_image", self.wrist_size or p.get("wrist_size", 0))) if s}
 
     @property
     def n_image_tokens(self) -> int:
@@ -249,6 +259,21 @@ class TokenModel(nn.Module):
             self.object_slot = nn.Parameter(torch.zeros(cfg.object_slots, d))
             self.register_buffer("objects_mean", torch.zeros(cfg.object_cols))
             self.register_buffer("objects_std", torch.ones(cfg.object_cols))
+        if cfg.perceive:
+            from .perception import ObjectPerception
+            p = cfg.perceive
+            if (cfg.object_slots, cfg.object_cols, cfg.proprio_dim) != (p["slots"], 12, 9):
+                raise ValueError(f"a perception stage fills {p['slots']} object rows of 12 numbers from 9 proprio "
+                                 f"values; valid: object_slots={p['slots']}, object_cols=12, proprio_dim=9 (got "
+                                 f"{cfg.object_slots}, {cfg.object_cols}, {cfg.proprio_dim})")
+            for key, size in (("image", cfg.image_size), ("wrist", cfg.wrist_size)):
+                if size and size != p[f"{key}_size"]:
+                    raise ValueError(f"{key}_size {size}: the image tokens and the perception stage read the same "
+                                     f"frames; valid: {p[f'{key}_size']}")
+            self.perceive = ObjectPerception(p)
+            # the perception stage's tasks as this model's instruction tokens (models.perception.compose fills it)
+            self.register_buffer("perceive_instr", torch.zeros(len(p["instructions"]), cfg.instr_len,
+                                                                dtype=torch.long))
         if cfg.wrist_size and not cfg.image_size:
             raise ValueError("wrist_size: the wrist camera comes beside the agent view; valid: image_size > 0 too")
         for name, size in (("image", cfg.image_size), ("wrist", cfg.wrist_size)):
@@ -466,6 +491,15 @@ class TokenModel(nn.Module):
         x = x.view(B, size // p, p, size // p, p, 3).permute(0, 1, 3, 2, 4, 5)
         return (self.patch_in if key == "image" else self.wrist_patch_in)(x.reshape(B, -1, p * p * 3))
 
+    def _perceived(self, prefix: dict) -> torch.Tensor:
+        """Object rows read by the perception stage from the frames; its task is the instruction's."""
+        instr = prefix["instruction"]
+        hit = (instr[:, None, :] == self.perceive_instr[None]).all(-1)            # (B, tasks)
+        if not hit.any(1).all():
+            raise ValueError("instruction is not one of the perception stage's tasks; valid: "
+                             f"{self.cfg.perceive['instructions']}")
+        return self.perceive.rows(prefix["image"], prefix["wrist_image"], prefix["proprio"], hit.float().argmax(1))
+
     def embed_prefix(self, prefix: dict, instruction: bool = True) -> torch.Tensor:
         """Input embeddings of the prefix; `instruction=False`: of the positions after the instruction only."""
         c, dt = self.cfg, self.pos_emb.weight.dtype
@@ -482,7 +516,7 @@ class TokenModel(nn.Module):
                 s = F.pad(s, (0, pad)).view(s.shape[0], c.n_state_tokens, c.state_chunk)
                 parts.append(torch.einsum("btc,tcd->btd", s, self.state_w) + self.state_b)
         if c.object_slots:
-            o = prefix["objects"].to(dt)                                 # (B, slots, 1 + cols)
+            o = (self._perceived(prefix) if c.perceive else prefix["objects"]).to(dt)   # (B, slots, 1 + cols)
             if o.shape[1:] != (c.object_slots, 1 + c.object_cols):
                 raise ValueError(f"objects is {tuple(o.shape[1:])}, model expects ({c.object_slots}, {1 + c.object_cols})")
             kind = o[..., 0].long()

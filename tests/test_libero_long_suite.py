@@ -426,6 +426,26 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
                 "--threads", "1", "--val-share", "0", "--image-encoder", "conv", "--aug-shift", "2", "--patch", "16",
                 "--obs", "image,wrist_image,proprio", "--aux-objects", "0.5"])
     cfg = json.loads((ck / "config.json").read_text())
+    # the perception stage trains on the same file's frames and object rows, and reads them back as the suite's rows
+    import torch
+    from models.perception import load_perception, main as perception_main
+    perception_main(["--data", str(out), "--out", str(tmp_path / "perc"), "--steps", "2", "--batch", "4",
+                     "--every", "8", "--val-share", "0", "--threads", "1", "--keypoints", "4", "--width", "8",
+                     "--hidden", "16", "--save-every", "0"])
+    perc = load_perception(tmp_path / "perc")
+    assert perc.cfg["instructions"] == [load_demos(out)[0]["instruction"]] and perc.cfg["image_size"] == 32
+    kinds = load_demos(out)[0]["obs"]["objects"][0, :, 0]
+    rows = perc.rows(*(torch.from_numpy(demo[k][:2]) for k in ("image", "wrist_image", "proprio")),
+                     torch.zeros(2, dtype=torch.long))
+    assert rows[:, :, 0].tolist() == [kinds.tolist()] * 2
+    # a policy trained on the rows the stage perceives: the stage rides inside it, frozen
+    train.main(["--suite", "libero_long", "--data", str(out), "--out", str(tmp_path / "seen"), "--d-model", "32",
+                "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "2", "--eval-every", "2",
+                "--save-every", "0", "--threads", "1", "--val-share", "0", "--obs", "objects,proprio",
+                "--perceive", str(tmp_path / "perc")])
+    seen = load_checkpoint(tmp_path / "seen")[0]
+    assert seen.cfg.perceive == perc.cfg and seen.cfg.frames == {"image": 32, "wrist_image": 32}
+    assert all(torch.equal(v, perc.state_dict()[k]) for k, v in seen.perceive.state_dict().items())
     assert cfg["record"]["hyper"]["aux_objects"] == 0.5 and "aux_objects_loss" in cfg["record"]["history"][-1]
     assert cfg["model"]["object_slots"] == 0                  # the probe's target is not the policy's input
     # with the probe, an interrupted training resumes bit for bit too (its weights are in the training state)

@@ -1,0 +1,325 @@
+"""A perception stage for camera policies (issue 27): every object's pose from the agent view and the wrist camera.
+
+The per-object-token teacher succeeds from exact object rows (76.4%) and still succeeds with about a centimetre of
+error in them, nothing at 3 cm (scripts/object_noise_tolerance.py); the pixel policies' image tokens place objects
+at 5-7 cm. Their tokens come from a stride-16 stem (one token per 16 x 16 patch, one object's width), so a position
+finer than a patch must be coded in the features. This stage keeps the resolution instead: a small CNN at stride 4
+ends in K heatmaps whose spatial softmax gives K keypoints in image coordinates (robomimic's default image encoder;
+Levine et al. 2016), sub-pixel by construction, and an MLP maps both cameras' keypoints, the proprioception and the
+task to each object slot's position, orientation and joint. Trained on the simulator's object rows alone (a
+regression, no behaviour cloning); at test time it reads only pixels, proprioception and the task's instruction.
+
+    python -m models.perception --data A.hdf5,B.hdf5 --out models/checkpoints/libero_long/perception --steps 6000
+    python -m models.perception compose --teacher models/checkpoints/libero_long/teacher \
+        --perception models/checkpoints/libero_long/perception --out models/checkpoints/libero_long/teacher_perceived
+
+Its output is a full obs["objects"] table (`rows`): the kind and has-joint columns are the task's own (read from the
+demonstrations per instruction; they name which objects the task has, as the instruction does), position relative
+to the hand is the predicted position minus the hand's (proprioception).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+POSE = [0, 1, 2, 3, 4, 5, 6, 10]     # of an object row's numbers (row[1:]): pos(3), quat(4), joint
+EEF = slice(0, 3)                     # proprio: eef pos(3), eef quat(4), gripper(2)
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, K, H, W) heatmaps -> (B, K, 2) expected (x, y) in [-1, 1], a learned temperature per map."""
+
+    def __init__(self, k: int, h: int, w: int):
+        super().__init__()
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1))   # (H*W, 2)
+        self.log_temp = nn.Parameter(torch.zeros(k))
+
+    def forward(self, heat: torch.Tensor) -> torch.Tensor:
+        p = torch.softmax(heat.flatten(2) * self.log_temp.exp()[:, None], -1)      # (B, K, H*W)
+        return p @ self.grid
+
+
+class CameraKeypoints(nn.Module):
+    """(B, H, W, 3) uint8 frame -> (B, 3K) features: K keypoints (x, y) at stride 4 and K mean activations."""
+
+    def __init__(self, size: int, k: int = 32, width: int = 32):
+        super().__init__()
+        if size % 4:
+            raise ValueError(f"frame size {size} is not a multiple of 4; valid: 64, 128, ...")
+        c = width // 2
+
+        def block(i, o, s):
+            return [nn.Conv2d(i, o, 3, s, 1), nn.GroupNorm(4, o), nn.GELU()]
+        self.net = nn.Sequential(*block(5, c, 2), *block(c, c, 1), *block(c, width, 2), *block(width, width, 1),
+                                 *block(width, width, 1), nn.Conv2d(width, k, 1))
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, size), torch.linspace(-1, 1, size), indexing="ij")
+        self.register_buffer("coords", torch.stack([xs, ys])[None])                 # CoordConv: absolute position
+        self.softmax = SpatialSoftmax(k, size // 4, size // 4)
+        self.size = size
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        if img.shape[1:] != (self.size, self.size, 3):
+            raise ValueError(f"frame is {tuple(img.shape[1:])}, the perception stage expects "
+                             f"({self.size}, {self.size}, 3) uint8")
+        x = img.permute(0, 3, 1, 2).float() / 127.5 - 1.0
+        x = torch.cat([x, self.coords.expand(len(x), -1, -1, -1)], 1).contiguous(memory_format=torch.channels_last)
+        heat = self.net(x)
+        return torch.cat([self.softmax(heat).flatten(1), heat.mean((2, 3))], 1)
+
+
+class ObjectPerception(nn.Module):
+    """Agent view + wrist frames, proprioception and a task index -> every slot's normalised pose numbers."""
+
+    def __init__(self, cfg: dict):
+        super().__init__()
+        self.cfg = cfg
+        slots, k = cfg["slots"], cfg["keypoints"]
+        self.agent = CameraKeypoints(cfg["image_size"], k, cfg["width"])
+        self.wrist = CameraKeypoints(cfg["wrist_size"], k, cfg["width"])
+        self.task = nn.Embedding(len(cfg["instructions"]), 64)
+        h = cfg["hidden"]
+        self.head = nn.Sequential(nn.Linear(6 * k + 64 + 9, h), nn.GELU(), nn.Linear(h, h), nn.GELU(),
+                                  nn.Linear(h, slots * len(POSE)))
+        for name, n in (("pose_mean", len(POSE)), ("pose_std", len(POSE)), ("proprio_mean", 9), ("proprio_std", 9)):
+            self.register_buffer(name, torch.zeros(n) if "mean" in name else torch.ones(n))
+        self.register_buffer("kinds", torch.tensor(cfg["kinds"], dtype=torch.float32))          # (tasks, slots)
+        self.register_buffer("has_joint", torch.tensor(cfg["has_joint"], dtype=torch.float32))  # (tasks, slots)
+
+    def task_index(self, instruction: str) -> int:
+        try:
+            return self.cfg["instructions"].index(instruction)
+        except ValueError:
+            raise ValueError(f"instruction {instruction!r} is not one of the perception stage's tasks; valid: "
+                             f"{self.cfg['instructions']}") from None
+
+    def forward(self, image, wrist_image, proprio, task) -> torch.Tensor:
+        """-> (B, slots, 8) normalised [pos(3), quat(4), joint]."""
+        pr = (proprio.float() - self.proprio_mean) / self.proprio_std
+        x = torch.cat([self.agent(image), self.wrist(wrist_image), self.task(task), pr], 1)
+        return self.head(x).view(len(x), self.cfg["slots"], len(POSE))
+
+    @torch.no_grad()
+    def rows(self, image, wrist_image, proprio, task) -> torch.Tensor:
+        """-> (B, slots, 13) obs["objects"] rows: kind, pos(3), quat(4), pos - eef(3), joint, has_joint."""
+        pose = self(image, wrist_image, proprio, task) * self.pose_std + self.pose_mean
+        kind, joint = self.kinds[task], self.has_joint[task]
+        rel = pose[..., 0:3] - proprio[:, None, EEF].float()
+        out = torch.cat([kind[..., None], pose[..., 0:7], rel, pose[..., 7:8] * joint[..., None], joint[..., None]], -1)
+        return out * (kind > 0)[..., None]
+
+
+def save_perception(path, model: ObjectPerception, record: dict) -> None:
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path / "perception.safetensors"))
+    (path / "perception.json").write_text(json.dumps({"config": model.cfg, "record": record}, indent=2))
+
+
+def load_perception(path) -> ObjectPerception:
+    path = Path(path)
+    for f in ("perception.json", "perception.safetensors"):
+        if not (path / f).is_file():
+            raise FileNotFoundError(f"{path / f} missing; valid: a folder `python -m models.perception` wrote "
+                                    "(perception.json and perception.safetensors)")
+    model = ObjectPerception(json.loads((path / "perception.json").read_text())["config"])
+    model.load_state_dict(load_file(str(path / "perception.safetensors")))
+    return model.eval()
+
+
+def with_perception(model, stage: ObjectPerception, instr_tok):
+    """An object-token TokenModel -> the same weights with `stage` inside it (ModelConfig.perceive), frozen: its
+    object rows come from the frames. The stage's tasks are matched by this model's instruction tokens."""
+    from .transformer import ModelConfig, TokenModel
+    if not model.cfg.object_slots:
+        raise ValueError("the model reads no object rows (object_slots 0); valid: an object-token model "
+                         "(models/checkpoints/libero_long/teacher, or --obs objects,proprio)")
+    composed = TokenModel(ModelConfig(**{**model.cfg.to_dict(), "perceive": stage.cfg}))
+    missing, unexpected = composed.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("perceive") for k in missing):
+        raise ValueError(f"not an object-token model of this config: missing {missing}, unexpected {unexpected}")
+    composed.perceive.load_state_dict(stage.state_dict())
+    composed.perceive.requires_grad_(False)
+    with torch.no_grad():
+        composed.perceive_instr.copy_(torch.stack([torch.as_tensor(instr_tok.encode(i))
+                                                   for i in stage.cfg["instructions"]]))
+    return composed.to(next(model.parameters()).dtype)
+
+
+def compose(teacher, perception, out) -> Path:
+    """The object-state teacher with the perception stage inside it (ModelConfig.perceive): its object rows come from
+    the frames, so the checkpoint runs on pixels, proprioception and the instruction alone, with every decoder."""
+    from .checkpoint import load_checkpoint, save_checkpoint
+    from .data import render_record
+    model, atok, itok, cfg = load_checkpoint(teacher)
+    if not model.cfg.object_slots:
+        raise ValueError(f"{teacher} reads no object rows (object_slots 0); valid: an object-token teacher "
+                         "(models/checkpoints/libero_long/teacher)")
+    stage = load_perception(perception)
+    composed = with_perception(model, stage, itok)
+    rec = json.loads((Path(perception) / "perception.json").read_text())["record"]
+    record = {"kind": "composed", "objective": "none: the teacher's weights and the perception stage's, unchanged",
+              "teacher": {"path": str(teacher), **{k: cfg["record"].get(k) for k in ("data", "git_rev", "n_demos")}},
+              "perception": {"path": str(perception), **{k: rec.get(k) for k in ("data", "git_rev", "steps",
+                                                                                 "train_wall_s", "history")}},
+              "data": rec["data"], "render": render_record(rec["data"])}
+    return save_checkpoint(out, composed.eval(), atok, itok, record)
+
+
+def load_frames(path, every: int):
+    """Every `every`-th frame of each demonstration: agent and wrist frames, proprio, object rows, task and demo
+    index per frame, plus the demonstrations' instructions in order of first appearance."""
+    import h5py
+    from suites.collect import load_demos
+    demos = load_demos(path, obs_keys=["proprio", "objects"])
+    n = sum(len(range(0, len(d["actions"]), every)) for d in demos)
+    first = h5py.File(demos[0]["file"], "r")["data"][demos[0]["name"]]["obs"]
+    out = {k: np.empty((n, *first[k].shape[1:]), np.uint8) for k in ("image", "wrist_image")}
+    proprio, objects, task, demo, instructions, at = [], [], [], [], [], 0
+    for i, d in enumerate(demos):
+        if d["instruction"] not in instructions:
+            instructions.append(d["instruction"])
+        with h5py.File(d["file"], "r") as f:
+            obs = f["data"][d["name"]]["obs"]
+            for k in out:
+                x = obs[k][()][::every]      # whole then strided: a strided read of gzip chunks is 10x slower
+                out[k][at:at + len(x)] = x
+        m = len(x)
+        proprio.append(d["obs"]["proprio"][::every])
+        objects.append(d["obs"]["objects"][::every])
+        task += [instructions.index(d["instruction"])] * m
+        demo += [i] * m
+        at += m
+    out.update(proprio=np.concatenate(proprio).astype(np.float32), objects=np.concatenate(objects),
+               task=np.array(task), demo=np.array(demo))
+    return out, instructions, len(demos)
+
+
+def position_error_cm(model: ObjectPerception, data: dict, idx: np.ndarray, batch: int = 256) -> np.ndarray:
+    """Per occupied slot of the frames `idx`: the 3-D error of the predicted position, in centimetres."""
+    errs = []
+    model.eval()
+    for s in range(0, len(idx), batch):
+        j = idx[s:s + batch]
+        rows = model.rows(*(torch.from_numpy(data[k][j]) for k in ("image", "wrist_image", "proprio", "task")))
+        o = data["objects"][j]
+        occ = o[..., 0] > 0
+        errs.append(100 * np.linalg.norm((rows[..., 1:4].numpy() - o[..., 1:4])[occ], axis=-1))
+    model.train()
+    return np.concatenate(errs)
+
+
+def main(argv=None) -> None:
+    import sys
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["compose"]:
+        p = argparse.ArgumentParser(prog="python -m models.perception compose", description=compose.__doc__)
+        p.add_argument("--teacher", required=True, help="an object-token checkpoint")
+        p.add_argument("--perception", required=True, help="a folder this module's training wrote")
+        p.add_argument("--out", required=True)
+        a = p.parse_args(argv[1:])
+        print(f"saved {compose(a.teacher, a.perception, a.out)}")
+        return
+    from models.data import object_stats, render_record
+    from models.train import split_demos
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="demonstration files with image, wrist_image and objects")
+    p.add_argument("--out", required=True)
+    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--every", type=int, default=2, help="use every N-th frame of each demonstration")
+    p.add_argument("--keypoints", type=int, default=32)
+    p.add_argument("--width", type=int, default=32)
+    p.add_argument("--hidden", type=int, default=512)
+    p.add_argument("--val-share", type=float, default=0.05, help="held-out demonstrations (models.train's split)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--eval-every", type=int, default=500)
+    p.add_argument("--save-every", type=int, default=250, help="resumable training state every N steps (0: never)")
+    p.add_argument("--state", help="training-state file (default runs/train/perception_<out folder name>.pt)")
+    p.add_argument("--resume", action="store_true")
+    a = p.parse_args(argv)
+    torch.manual_seed(a.seed)
+    torch.set_num_threads(a.threads)
+    t0 = time.time()
+    data, instructions, n_demos = load_frames(a.data, a.every)
+    load_s = time.time() - t0
+    val = split_demos(n_demos, a.val_share, a.seed)
+    is_val = np.isin(data["demo"], val)
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)[::3]
+    occ = data["objects"][..., 0]
+    kinds = [occ[data["task"] == t][0].tolist() for t in range(len(instructions))]
+    joints = [data["objects"][data["task"] == t][0, :, 12].tolist() for t in range(len(instructions))]
+    cfg = {"image_size": data["image"].shape[1], "wrist_size": data["wrist_image"].shape[1],
+           "slots": data["objects"].shape[1], "keypoints": a.keypoints, "width": a.width, "hidden": a.hidden,
+           "instructions": instructions, "kinds": kinds, "has_joint": joints}
+    model = ObjectPerception(cfg)
+    mean, std = object_stats(data["objects"][~is_val])
+    tr_pro = torch.from_numpy(data["proprio"][~is_val])
+    with torch.no_grad():
+        model.pose_mean.copy_(mean[POSE]), model.pose_std.copy_(std[POSE])
+        model.proprio_mean.copy_(tr_pro.mean(0)), model.proprio_std.copy_(tr_pro.std(0).clamp_min(1e-3))
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, a.lr, total_steps=a.steps, pct_start=0.05)
+    state_file = Path(a.state or Path("runs/train") / f"perception_{Path(a.out).name}.pt")
+    step, history = 0, []
+    if a.resume and state_file.is_file():
+        st = torch.load(state_file, weights_only=False)
+        model.load_state_dict(st["model"]), opt.load_state_dict(st["opt"]), sched.load_state_dict(st["sched"])
+        step, history = st["step"], st["history"]
+        print(f"resumed at step {step}")
+    g = np.random.default_rng(a.seed + step)
+    target_all = torch.from_numpy(data["objects"][..., 1:][..., POSE]).float()
+    has_joint = torch.from_numpy(data["objects"][..., 12] > 0)
+    train_t0, running = time.time(), []
+    while step < a.steps:
+        j = g.choice(train_idx, a.batch)
+        pred = model(*(torch.from_numpy(data[k][j]) for k in ("image", "wrist_image", "proprio", "task")))
+        target = (target_all[j] - model.pose_mean) / model.pose_std
+        o = torch.from_numpy(data["objects"][j])
+        w = (o[..., 0] > 0).float()[..., None].expand(-1, -1, len(POSE)).clone()
+        w[..., 7] *= has_joint[j].float()
+        loss = (F.smooth_l1_loss(pred, target, reduction="none", beta=0.1) * w).sum() / w.sum().clamp_min(1)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        step += 1
+        running.append(loss.item())
+        if len(val_idx) and (step % a.eval_every == 0 or step == a.steps):
+            e = position_error_cm(model, data, val_idx)
+            history.append({"step": step, "train_loss": float(np.mean(running)), "val_pos_median_cm":
+                            float(np.median(e)), "val_pos_p90_cm": float(np.percentile(e, 90)),
+                            "wall_s": round(time.time() - train_t0, 1)})
+            running = []
+            print(json.dumps(history[-1]), flush=True)
+        if a.save_every and (step % a.save_every == 0 or step == a.steps):
+            state_file.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "step": step, "history": history}, state_file)
+    record = {"data": a.data, "render": render_record(a.data),
+              "n_demos": n_demos, "val_demos": val.tolist(), "frames_every": a.every,
+              "train_frames": int(len(train_idx)), "steps": a.steps, "batch": a.batch, "lr": a.lr,
+              "threads": a.threads, "load_s": round(load_s, 1), "train_wall_s": round(time.time() - train_t0, 1),
+              "history": history, "n_params": sum(p.numel() for p in model.parameters())}
+    try:
+        import subprocess
+        record["git_rev"] = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        pass
+    save_perception(a.out, model, record)
+    print(f"saved {a.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""The perception stage (models/perception.py): keypoints where the heat is, object rows built as the suite builds
+them, its errors, a save/load round trip, and that it learns where an object is from pixels."""
+import numpy as np
+import pytest
+import torch
+
+from models.perception import ObjectPerception, SpatialSoftmax, load_perception, save_perception
+
+
+def _cfg(size=32, slots=3):
+    return {"image_size": size, "wrist_size": size, "slots": slots, "keypoints": 4, "width": 8, "hidden": 32,
+            "instructions": ["put the cube in", "open the drawer"], "kinds": [[3, 5, 0], [2, 0, 0]],
+            "has_joint": [[0, 1, 0], [1, 0, 0]]}
+
+
+def test_spatial_softmax_finds_the_peak_and_splits_between_two():
+    ss = SpatialSoftmax(2, 8, 8)
+    with torch.no_grad():
+        ss.log_temp.fill_(5.0)                        # sharp: the expectation sits on the maximum
+    heat = torch.zeros(1, 2, 8, 8)
+    heat[0, 0, 2, 6] = 10.0                            # row 2, column 6
+    heat[0, 1, 4, 1] = heat[0, 1, 4, 2] = 10.0         # two equal peaks side by side: halfway, finer than a cell
+    kp = ss(heat)[0]
+    grid = torch.linspace(-1, 1, 8)
+    assert torch.allclose(kp[0], torch.stack([grid[6], grid[2]]), atol=1e-4)
+    assert torch.allclose(kp[1], torch.stack([(grid[1] + grid[2]) / 2, grid[4]]), atol=1e-4)
+
+
+def test_rows_are_the_suites_columns_and_bad_inputs_are_named():
+    torch.manual_seed(0)
+    m = ObjectPerception(_cfg()).eval()
+    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
+    proprio = torch.randn(2, 9)
+    rows = m.rows(img, img, proprio, torch.tensor([0, 1]))
+    assert rows.shape == (2, 3, 13)
+    assert rows[0, :, 0].tolist() == [3, 5, 0] and rows[1, :, 0].tolist() == [2, 0, 0]   # the task's kinds
+    assert (rows[0, 2] == 0).all() and (rows[1, 1:] == 0).all()                          # empty slots stay empty
+    assert torch.allclose(rows[0, :2, 8:11], rows[0, :2, 1:4] - proprio[0, :3])          # pos - eef
+    assert rows[0, 0, 11] == 0 and rows[0, 0, 12] == 0 and rows[0, 1, 12] == 1           # joint only where one is
+    assert m.task_index("open the drawer") == 1
+    with pytest.raises(ValueError, match="not one of the perception stage's tasks; valid"):
+        m.task_index("stack the cubes")
+    with pytest.raises(ValueError, match=r"expects \(32, 32, 3\) uint8"):
+        m.rows(img[:, :16], img, proprio, torch.tensor([0, 1]))
+
+
+def test_save_and_load_give_the_same_rows(tmp_path):
+    torch.manual_seed(1)
+    m = ObjectPerception(_cfg()).eval()
+    with torch.no_grad():
+        m.pose_mean.fill_(0.3)
+    save_perception(tmp_path / "p", m, {"note": "test"})
+    back = load_perception(tmp_path / "p")
+    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
+    args = (img, img, torch.randn(1, 9), torch.tensor([0]))
+    assert torch.equal(m.rows(*args), back.rows(*args))
+    with pytest.raises(FileNotFoundError, match="perception.json missing"):
+        load_perception(tmp_path / "nothing")
+
+
+def test_it_learns_where_a_square_is_from_the_pixels():
+    """A red 4 x 4 square at a random place on a grey frame; the stage must read its position (slot 0's x, y)."""
+    torch.manual_seed(0)
+    g = np.random.default_rng(0)
+    m = ObjectPerception(_cfg(slots=1) | {"kinds": [[1], [1]], "has_joint": [[0], [0]]})
+
+    def batch(n):
+        img = np.full((n, 32, 32, 3), 128, np.uint8)
+        xy = g.integers(2, 26, (n, 2))
+        for i, (x, y) in enumerate(xy):
+            img[i, y:y + 4, x:x + 4] = (255, 0, 0)
+        target = torch.zeros(n, 1, 8)
+        target[:, 0, :2] = torch.from_numpy((xy - 14) / 7.0).float()
+        return torch.from_numpy(img), target
+
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    test_img, test_t = batch(64)
+    args = (torch.zeros(64, 9), torch.zeros(64, dtype=torch.long))
+
+    def err():
+        with torch.no_grad():
+            return (m(test_img, test_img, *args)[:, 0, :2] - test_t[:, 0, :2]).abs().mean().item()
+    first = err()
+    for _ in range(150):
+        img, t = batch(32)
+        loss = (m(img, img, torch.zeros(32, 9), torch.zeros(32, dtype=torch.long))[:, 0, :2] - t[:, 0, :2]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert err() < 0.25 * first                       # in pixels: from ~5 (chance) to about one
+
+
+def test_composed_teacher_reads_the_rows_the_stage_perceives(tmp_path):
+    """compose(): the object-token teacher with the stage inside; its logits are the teacher's on the perceived rows,
+    Jacobi stays exact on it, and a policy of it asks the runner for frames, not object rows."""
+    import h5py
+    from bench.policy import TokenPolicy
+    from decoders import get_decoder
+    from models.checkpoint import load_checkpoint, save_checkpoint
+    from models.perception import compose
+    from models.synthetic import random_model
+    from models.tokenizers import ActionTokenizer, InstructionTokenizer
+    teacher = random_model("tiny", weight_std=0.3, state_dim=0, object_slots=3, object_cols=12, proprio_dim=9)
+    atok, itok = ActionTokenizer(np.full(7, -1.0), np.full(7, 1.0)), InstructionTokenizer(max_len=16)
+    save_checkpoint(tmp_path / "teacher", teacher, atok, itok, {"data": "x.hdf5"})
+    with h5py.File(tmp_path / "frames.hdf5", "w") as f:            # what the stage's record names as its data
+        f.create_group("data").attrs["image_size"] = 32
+    torch.manual_seed(2)
+    stage = ObjectPerception(_cfg()).eval()
+    save_perception(tmp_path / "perc", stage, {"data": str(tmp_path / "frames.hdf5")})
+    save_checkpoint(tmp_path / "plain", random_model("tiny", state_dim=0, proprio_dim=9), atok, itok, {})
+    with pytest.raises(ValueError, match="reads no object rows"):
+        compose(tmp_path / "plain", tmp_path / "perc", tmp_path / "bad")
+    compose(tmp_path / "teacher", tmp_path / "perc", tmp_path / "composed")
+    model, _, itok2, cfg = load_checkpoint(tmp_path / "composed")
+    assert model.cfg.frames == {"image": 32, "wrist_image": 32} and cfg["record"]["kind"] == "composed"
+    assert cfg["record"]["render"][str(tmp_path / "frames.hdf5")]["image_size"] == 32
+    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
+    instr = torch.as_tensor(np.stack([itok2.encode("open the drawer"), itok2.encode("put the cube in")]))
+    pre = {"instruction": instr, "image": img, "wrist_image": img.flip(1), "proprio": torch.randn(2, 9)}
+    rows = stage.rows(pre["image"], pre["wrist_image"], pre["proprio"], torch.tensor([1, 0]))
+    with torch.no_grad():
+        want, _ = teacher.prefill({"instruction": instr, "objects": rows, "proprio": pre["proprio"]})
+        got, _ = model.prefill(pre)
+    assert torch.allclose(got, want, atol=1e-5)
+    (a, _, _), (b, _, _) = get_decoder("ar").run(model, pre), get_decoder("jacobi").run(model, pre)
+    assert torch.equal(a.tokens, b.tokens)
+    with pytest.raises(ValueError, match="not one of the perception stage's tasks"):
+        model.prefill({**pre, "instruction": torch.as_tensor(np.stack([itok2.encode("stack cubes")] * 2))})
+    policy = TokenPolicy(model, atok, itok2, "ar")
+    assert policy.keys == ["proprio", "image", "wrist_image"] and policy.env_kwargs == {"image_size": 32, "wrist": True}
