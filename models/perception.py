@@ -48,10 +48,17 @@ class SpatialSoftmax(nn.Module):
         return p @ self.grid
 
 
-class CameraKeypoints(nn.Module):
-    """(B, H, W, 3) uint8 frame -> (B, 3K) features: K keypoints (x, y) at stride 4 and K mean activations."""
+FILM_AT = (11, 14)     # CameraKeypoints.net: after the activations of its last two blocks (at stride 4)
 
-    def __init__(self, size: int, k: int = 32, width: int = 32):
+
+class CameraKeypoints(nn.Module):
+    """(B, H, W, 3) uint8 frame -> (B, 3K) features: K keypoints (x, y) at stride 4 and K mean activations.
+
+    `film`: the last two blocks are scaled and shifted per channel by the task (FiLM, from a `film`-wide task
+    vector), so a heatmap can be "this task's lemon" rather than "anything yellow", which the robot's base also is:
+    a spatial softmax over a map with two peaks returns their mean."""
+
+    def __init__(self, size: int, k: int = 32, width: int = 32, film: int = 0):
         super().__init__()
         if size % 4:
             raise ValueError(f"frame size {size} is not a multiple of 4; valid: 64, 128, ...")
@@ -65,14 +72,27 @@ class CameraKeypoints(nn.Module):
         self.register_buffer("coords", torch.stack([xs, ys])[None])                 # CoordConv: absolute position
         self.softmax = SpatialSoftmax(k, size // 4, size // 4)
         self.size = size
+        self.film = None
+        if film:
+            self.film = nn.Linear(film, 2 * len(FILM_AT) * width)
+            nn.init.zeros_(self.film.weight), nn.init.zeros_(self.film.bias)      # starts as the plain network
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
+    def forward(self, img: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
         if img.shape[1:] != (self.size, self.size, 3):
             raise ValueError(f"frame is {tuple(img.shape[1:])}, the perception stage expects "
                              f"({self.size}, {self.size}, 3) uint8")
         x = img.permute(0, 3, 1, 2).float() / 127.5 - 1.0
         x = torch.cat([x, self.coords.expand(len(x), -1, -1, -1)], 1).contiguous(memory_format=torch.channels_last)
-        heat = self.net(x)
+        if self.film is None:
+            heat = self.net(x)
+        else:
+            g = self.film(cond).view(len(x), len(FILM_AT), 2, -1, 1, 1)
+            for i, m in enumerate(self.net):
+                x = m(x)
+                if i in FILM_AT:
+                    j = FILM_AT.index(i)
+                    x = x * (1 + g[:, j, 0]) + g[:, j, 1]
+            heat = x
         return torch.cat([self.softmax(heat).flatten(1), heat.mean((2, 3))], 1)
 
 
@@ -83,8 +103,9 @@ class ObjectPerception(nn.Module):
         super().__init__()
         self.cfg = cfg
         slots, k = cfg["slots"], cfg["keypoints"]
-        self.agent = CameraKeypoints(cfg["image_size"], k, cfg["width"])
-        self.wrist = CameraKeypoints(cfg["wrist_size"], k, cfg["width"])
+        film = 64 if cfg.get("film") else 0
+        self.agent = CameraKeypoints(cfg["image_size"], k, cfg["width"], film)
+        self.wrist = CameraKeypoints(cfg["wrist_size"], k, cfg["width"], film)
         self.task = nn.Embedding(len(cfg["instructions"]), 64)
         h = cfg["hidden"]
         self.head = nn.Sequential(nn.Linear(6 * k + 64 + 9, h), nn.GELU(), nn.Linear(h, h), nn.GELU(),
@@ -104,7 +125,9 @@ class ObjectPerception(nn.Module):
     def forward(self, image, wrist_image, proprio, task) -> torch.Tensor:
         """-> (B, slots, 8) normalised [pos(3), quat(4), joint]."""
         pr = (proprio.float() - self.proprio_mean) / self.proprio_std
-        x = torch.cat([self.agent(image), self.wrist(wrist_image), self.task(task), pr], 1)
+        t = self.task(task)
+        cond = t if self.cfg.get("film") else None
+        x = torch.cat([self.agent(image, cond), self.wrist(wrist_image, cond), t, pr], 1)
         return self.head(x).view(len(x), self.cfg["slots"], len(POSE))
 
     @torch.no_grad()
@@ -240,6 +263,7 @@ def main(argv=None) -> None:
     p.add_argument("--keypoints", type=int, default=32)
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--hidden", type=int, default=512)
+    p.add_argument("--film", action="store_true", help="condition both cameras' last conv blocks on the task (FiLM)")
     p.add_argument("--val-share", type=float, default=0.05, help="held-out demonstrations (models.train's split)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -261,6 +285,7 @@ def main(argv=None) -> None:
     joints = [data["objects"][data["task"] == t][0, :, 12].tolist() for t in range(len(instructions))]
     cfg = {"image_size": data["image"].shape[1], "wrist_size": data["wrist_image"].shape[1],
            "slots": data["objects"].shape[1], "keypoints": a.keypoints, "width": a.width, "hidden": a.hidden,
+           "film": a.film,
            "instructions": instructions, "kinds": kinds, "has_joint": joints}
     model = ObjectPerception(cfg)
     mean, std = object_stats(data["objects"][~is_val])

@@ -10,11 +10,17 @@
 #                  (about 70 min alone on that machine; 13.5 GB of frames in memory). A continuation from it:
 #                  INIT=models/checkpoints/libero_long/teacher_pixels LR=5e-4 OUT=models/checkpoints/libero_long/teacher_pixels_long
 #                  (a fresh one-cycle schedule at the lower peak; the object-pose probe starts again, see models/aux_objects.py)
+#   STAGE=perception  a perception stage on the same frames (models/perception.py): every object's pose from both
+#                  cameras through stride-4 spatial-softmax keypoints, trained on the object rows alone (6,000 steps of
+#                  batch 64, every 2nd frame, about 55 min alone at two threads)
+#   STAGE=compose  the object teacher with that stage inside it: models/checkpoints/libero_long/teacher_perceived
+#   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
+#                  models/checkpoints/libero_long/teacher_perceived_ft
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
 set -euo pipefail
-STAGE=${STAGE:?STAGE: collect | train | eval | methods}
+STAGE=${STAGE:?STAGE: collect | train | perception | compose | finetune | eval | methods}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 T1=can_and_milk_in_bin,cube_and_lemon_on_plate,stack_red_on_green_and_bread_in_bin,stack_three_cubes,open_drawer_and_put_cube_in
 T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_can_on_plate,bread_on_plate_and_milk_in_bin,red_cube_on_plate_and_blue_on_red
@@ -35,6 +41,17 @@ case $STAGE in
     python -m models.train --suite libero_long --data "$DATA" --obs image,wrist_image,proprio --image-encoder conv \
       --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr ${LR:-1e-3} --threads 2 \
       --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${INIT:+--init "$INIT"} ${RESUME:+--resume} ;;
+  perception)
+    python -m models.perception --data "$DATA" --out models/checkpoints/libero_long/perception_pixels \
+      --steps ${STEPS:-6000} --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
+  compose)
+    python -m models.perception compose --teacher models/checkpoints/libero_long/teacher \
+      --perception models/checkpoints/libero_long/perception_pixels --out models/checkpoints/libero_long/teacher_perceived ;;
+  finetune)
+    python -m models.train --suite libero_long --data "$DATA" --obs objects,proprio \
+      --perceive models/checkpoints/libero_long/perception_pixels --init models/checkpoints/libero_long/teacher_perceived \
+      --steps ${STEPS:-2000} --batch 64 --lr ${LR:-3e-4} --threads 2 --val-share 0.05 --eval-every 500 --save-every 250 \
+      --out models/checkpoints/libero_long/teacher_perceived_ft ${RESUME:+--resume} ;;
   eval)
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
       --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
@@ -48,5 +65,5 @@ case $STAGE in
       "fastv(k=2,ratio=0.25)@$M" "fastv(k=2,ratio=0.5)@$M" "fastv(k=2,ratio=0.75)@$M" \
       "token_reuse(exact=True)@$M" "token_reuse(threshold=0.0)@$M" "token_reuse(threshold=2.0)@$M" \
       "token_reuse(threshold=8.0)@$M" ;;
-  *) echo "STAGE: collect | train | eval | methods, not $STAGE" >&2; exit 2 ;;
+  *) echo "STAGE: collect | train | perception | compose | finetune | eval | methods, not $STAGE" >&2; exit 2 ;;
 esac

@@ -44,11 +44,18 @@ def test_rows_are_the_suites_columns_and_bad_inputs_are_named():
         m.rows(img[:, :16], img, proprio, torch.tensor([0, 1]))
 
 
-def test_save_and_load_give_the_same_rows(tmp_path):
+@pytest.mark.parametrize("film", [False, True])
+def test_save_and_load_give_the_same_rows(tmp_path, film):
     torch.manual_seed(1)
-    m = ObjectPerception(_cfg()).eval()
+    m = ObjectPerception(_cfg() | {"film": film}).eval()
     with torch.no_grad():
         m.pose_mean.fill_(0.3)
+        if film:                                  # task-conditioned maps: another task, other keypoints
+            m.agent.film.weight.normal_(0, 0.5)
+            img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
+            cond = m.task(torch.tensor([0, 1]))
+            kp = m.agent(img.expand(2, -1, -1, -1), cond)
+            assert not torch.allclose(kp[0], kp[1])
     save_perception(tmp_path / "p", m, {"note": "test"})
     back = load_perception(tmp_path / "p")
     img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
@@ -58,11 +65,12 @@ def test_save_and_load_give_the_same_rows(tmp_path):
         load_perception(tmp_path / "nothing")
 
 
-def test_it_learns_where_a_square_is_from_the_pixels():
+@pytest.mark.parametrize("film", [False, True])
+def test_it_learns_where_a_square_is_from_the_pixels(film):
     """A red 4 x 4 square at a random place on a grey frame; the stage must read its position (slot 0's x, y)."""
     torch.manual_seed(0)
     g = np.random.default_rng(0)
-    m = ObjectPerception(_cfg(slots=1) | {"kinds": [[1], [1]], "has_joint": [[0], [0]]})
+    m = ObjectPerception(_cfg(slots=1) | {"kinds": [[1], [1]], "has_joint": [[0], [0]], "film": film})
 
     def batch(n):
         img = np.full((n, 32, 32, 3), 128, np.uint8)
