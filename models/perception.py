@@ -189,8 +189,9 @@ def compose(teacher, perception, out) -> Path:
     stage = load_perception(perception)
     composed = with_perception(model, stage, itok)
     rec = json.loads((Path(perception) / "perception.json").read_text())["record"]
-    record = {"kind": "composed", "objective": "none: the teacher's weights and the perception stage's, unchanged",
-              "teacher": {"path": str(teacher), **{k: cfg["record"].get(k) for k in ("data", "git_rev", "n_demos")}},
+    record = {"kind": "composed", "objective": "none: the policy's weights and the perception stage's, unchanged",
+              "policy": {"path": str(teacher), **{k: cfg["record"].get(k) for k in ("kind", "data", "git_rev",
+                                                                                    "n_demos")}},
               "perception": {"path": str(perception), **{k: rec.get(k) for k in ("data", "git_rev", "steps",
                                                                                  "train_wall_s", "history")}},
               "data": rec["data"], "render": render_record(rec["data"])}

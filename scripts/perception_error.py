@@ -1,0 +1,61 @@
+"""How well a perception stage (models/perception.py) locates each kind of object: the median 3-D position error on
+every 5th frame of held-out demonstrations (the stage's record's val_demos) and, for comparison, of as many training
+demonstrations, per object kind and per quarter of the episode, in centimetres.
+
+    python scripts/perception_error.py models/checkpoints/libero_long/perception_pixels [N_DEMOS] [OUT.md]
+
+N_DEMOS (default 28: all held-out ones) per split; OUT.md gets the table too.
+"""
+import json
+import sys
+
+import h5py
+import numpy as np
+import torch
+
+sys.path.insert(0, ".")
+from models.perception import load_perception  # noqa: E402
+from suites.collect import load_demos  # noqa: E402
+from suites.libero_long.tasks import KINDS  # noqa: E402
+
+folder = sys.argv[1]
+n = int(sys.argv[2]) if len(sys.argv) > 2 else 28
+torch.set_num_threads(2)
+stage = load_perception(folder)
+rec = json.load(open(f"{folder}/perception.json"))["record"]
+demos = load_demos(rec["data"], obs_keys=["proprio", "objects"])
+val = np.array(rec["val_demos"])
+train = np.random.default_rng(0).choice(np.setdiff1d(np.arange(len(demos)), val), n, replace=False)
+table = {}
+for split, sel in (("held-out", val[:n]), ("training", train)):
+    err, kind, phase = [], [], []
+    for i in sel:
+        d = demos[i]
+        idx = np.arange(0, len(d["actions"]), 5)
+        with h5py.File(d["file"]) as f:
+            o = f["data"][d["name"]]["obs"]
+            frames = [torch.from_numpy(o[k][()][idx]) for k in ("image", "wrist_image")]
+        task = torch.full((len(idx),), stage.task_index(d["instruction"]))
+        rows = stage.rows(*frames, torch.from_numpy(d["obs"]["proprio"][idx]).float(), task).numpy()
+        true = d["obs"]["objects"][idx]
+        occ = true[..., 0] > 0
+        err.append(100 * np.linalg.norm(rows[..., 1:4] - true[..., 1:4], axis=-1)[occ])
+        kind.append(true[..., 0][occ].astype(int))
+        phase.append(np.broadcast_to((4 * np.arange(len(idx)) // len(idx))[:, None], occ.shape)[occ])
+    table[split] = (np.concatenate(err), np.concatenate(kind), np.concatenate(phase))
+lines = [f"Perception stage `{folder}`: median position error, cm (p90 in brackets), every 5th frame of {n} held-out "
+         f"and {n} training demonstrations", "", "| | held-out | training |", "|---|---|---|"]
+
+
+def cell(e):
+    return f"{np.median(e):.1f} [{np.percentile(e, 90):.1f}] (n={len(e)})" if len(e) else "-"
+
+
+lines.append(f"| all objects | {cell(table['held-out'][0])} | {cell(table['training'][0])} |")
+for k in sorted(set(table["held-out"][1]) | set(table["training"][1])):
+    lines.append(f"| {KINDS[k]} | " + " | ".join(cell(e[kk == k]) for e, kk, _ in table.values()) + " |")
+for q in range(4):
+    lines.append(f"| quarter {q + 1} of the episode | " + " | ".join(cell(e[p == q]) for e, _, p in table.values()) + " |")
+print("\n".join(lines))
+if len(sys.argv) > 3:
+    open(sys.argv[3], "w").write("\n".join(lines) + "\n")
