@@ -67,7 +67,12 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
             hyper = rec.get("hyper", {})
             words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
                          f"{rec.get('n_demos')} demonstrations"
-                         + (f", a transformers {hyper['arch']} LM" if hyper.get("arch") else ""))
+                         + (f", a transformers {hyper['arch']} LM" if hyper.get("arch") else "")
+                         + (f", its objects read from pixels by {Path(hyper['perceive']).name}"
+                            if hyper.get("perceive") else ""))
+        elif kind == "composed":            # models.perception compose
+            words.append(f"{Path(rec.get('policy', {}).get('path', '?')).name} with the perception stage "
+                         f"{Path(rec.get('perception', {}).get('path', '?')).name} inside: reads pixels, not objects")
         elif kind == "student":
             was = Path(rec.get("teacher", "?")).name
             now = shipped_path(ck.parent.parent.name, was)

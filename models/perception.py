@@ -205,14 +205,23 @@ def load_frames(path, every: int):
     from suites.collect import load_demos
     demos = load_demos(path, obs_keys=["proprio", "objects"])
     n = sum(len(range(0, len(d["actions"]), every)) for d in demos)
-    first = h5py.File(demos[0]["file"], "r")["data"][demos[0]["name"]]["obs"]
-    out = {k: np.empty((n, *first[k].shape[1:]), np.uint8) for k in ("image", "wrist_image")}
+    with h5py.File(demos[0]["file"], "r") as f:
+        first = f["data"][demos[0]["name"]]["obs"]
+        shapes = {k: first[k].shape[1:] for k in ("image", "wrist_image") if k in first}
+    if len(shapes) < 2:
+        raise ValueError(f"{demos[0]['file']} holds {sorted(shapes) or 'no'} frames; valid: demonstrations collected "
+                         "with --wrist (agent view and wrist frames, `python -m suites.collect --image-size 128 --wrist`)")
+    out = {k: np.empty((n, *s), np.uint8) for k, s in shapes.items()}
     proprio, objects, task, demo, instructions, at = [], [], [], [], [], 0
     for i, d in enumerate(demos):
         if d["instruction"] not in instructions:
             instructions.append(d["instruction"])
         with h5py.File(d["file"], "r") as f:
             obs = f["data"][d["name"]]["obs"]
+            missing = [k for k in out if k not in obs]
+            if missing or "objects" not in d["obs"]:
+                raise ValueError(f"demo {d['name']} of {d['file']} has no {missing or ['objects']}; valid: "
+                                 "demonstrations collected with --wrist (agent view and wrist frames) and object rows")
             for k in out:
                 x = obs[k][()][::every]      # whole then strided: a strided read of gzip chunks is 10x slower
                 out[k][at:at + len(x)] = x

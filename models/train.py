@@ -220,9 +220,13 @@ def main(argv=None):
                 raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
                               f"{','.join(d['obs_keys'])})", "--obs with image")
             d[k] = getattr(a, k)
+    stage = None
     if a.perceive:
         if "objects" not in d["obs_keys"]:
             raise Refused("--perceive fills the object rows, and this run reads none", "--obs with objects")
+        from .perception import load_perception
+        with refusing("--perceive: "):
+            stage = load_perception(a.perceive)
         d["perceive"] = str(a.perceive)
     if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
@@ -238,11 +242,7 @@ def main(argv=None):
     aux = d.get("aux_objects")
     # the probe's target is read from the demonstrations beside the model's own perception keys
     load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
-    stage = None
-    if a.perceive:             # its frames are loaded beside the model's keys, for the stage to read
-        from .perception import load_perception
-        with refusing("--perceive: "):
-            stage = load_perception(a.perceive)
+    if stage is not None:      # its frames are loaded beside the model's keys, for the stage to read
         load_keys += tuple(k for k in IMAGE_KEYS if k not in load_keys)
     try:
         data, n_demos = load_samples(data_path, d["chunk"], instr_tok, load_keys)

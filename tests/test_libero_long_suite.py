@@ -443,6 +443,12 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
                 "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "2", "--eval-every", "2",
                 "--save-every", "0", "--threads", "1", "--val-share", "0", "--obs", "objects,proprio",
                 "--perceive", str(tmp_path / "perc")])
+    bad = ["--suite", "libero_long", "--data", str(out), "--out", str(tmp_path / "bad"), "--steps", "1"]
+    capsys.readouterr()
+    assert train.main([*bad, "--obs", "proprio", "--perceive", str(tmp_path / "perc")]) == 2
+    assert "--perceive fills the object rows" in capsys.readouterr().err
+    assert train.main([*bad, "--obs", "objects,proprio", "--perceive", str(tmp_path / "none")]) == 2
+    assert "perception.json missing" in capsys.readouterr().err
     seen = load_checkpoint(tmp_path / "seen")[0]
     assert seen.cfg.perceive == perc.cfg and seen.cfg.frames == {"image": 32, "wrist_image": 32}
     assert all(torch.equal(v, perc.state_dict()[k]) for k, v in seen.perceive.state_dict().items())
