@@ -5,6 +5,7 @@
 #   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean per task (50 for the first two tasks of
 #                  each half, collected before the count was lowered) and 20 DART per task, two processes on disjoint
 #                  task halves (about 35 min on a 2-core AMD EPYC; 556 demonstrations, 137 k frames per camera)
+#   STAGE=more     the same collection on fresh layouts (seeds from 2000 / 3000), files ${D}_more_*.hdf5
 #   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
 #                  object-pose probe as a training-only loss (weight 1), 4,000 steps of batch 64 at two threads
 #                  (about 70 min alone on that machine; 13.5 GB of frames in memory). A continuation from it:
@@ -20,7 +21,7 @@
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
 set -euo pipefail
-STAGE=${STAGE:?STAGE: collect | train | perception | compose | finetune | eval | methods}
+STAGE=${STAGE:?STAGE: collect | more | train | perception | compose | finetune | eval | methods}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 T1=can_and_milk_in_bin,cube_and_lemon_on_plate,stack_red_on_green_and_bread_in_bin,stack_three_cubes,open_drawer_and_put_cube_in
 T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_can_on_plate,bread_on_plate_and_milk_in_bin,red_cube_on_plate_and_blue_on_red
@@ -29,13 +30,16 @@ DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
 OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
 M=$(basename "$OUT")
 case $STAGE in
-  collect)
+  collect|more)
+    # more: the same recipe on fresh layouts (demo-split seeds from 2000 and 3000) into ${D}_more_*.hdf5, for the
+    # perception stage, whose held-out error is over-fitting to 53 layouts per task (docs/research-log.md)
+    if [ "$STAGE" = more ]; then S=_more; clean="--seed-offset 2000"; off=3000; else S=; clean=; off=1000; fi
     cam="--suite libero_long --image-size 128 --wrist --no-progress"
-    dart="--seed-offset 1000 --noise 0.3,0.3,0.3,0,0,0.1,0"
-    ( python -m suites.collect $cam --demos 30 --tasks $T1 --out $D"_a.hdf5" &&
-      python -m suites.collect $cam --demos 20 --tasks $T1 $dart --out $D"_dart_a.hdf5" ) &
-    ( python -m suites.collect $cam --demos 30 --tasks $T2 --out $D"_b.hdf5" &&
-      python -m suites.collect $cam --demos 20 --tasks $T2 $dart --out $D"_dart_b.hdf5" ) &
+    dart="--seed-offset $off --noise 0.3,0.3,0.3,0,0,0.1,0"
+    ( python -m suites.collect $cam $clean --demos 30 --tasks $T1 --out $D$S"_a.hdf5" &&
+      python -m suites.collect $cam --demos 20 --tasks $T1 $dart --out $D$S"_dart_a.hdf5" ) &
+    ( python -m suites.collect $cam $clean --demos 30 --tasks $T2 --out $D$S"_b.hdf5" &&
+      python -m suites.collect $cam --demos 20 --tasks $T2 $dart --out $D$S"_dart_b.hdf5" ) &
     wait ;;
   train)
     python -m models.train --suite libero_long --data "$DATA" --obs image,wrist_image,proprio --image-encoder conv \
@@ -65,5 +69,5 @@ case $STAGE in
       "fastv(k=2,ratio=0.25)@$M" "fastv(k=2,ratio=0.5)@$M" "fastv(k=2,ratio=0.75)@$M" \
       "token_reuse(exact=True)@$M" "token_reuse(threshold=0.0)@$M" "token_reuse(threshold=2.0)@$M" \
       "token_reuse(threshold=8.0)@$M" ;;
-  *) echo "STAGE: collect | train | perception | compose | finetune | eval | methods, not $STAGE" >&2; exit 2 ;;
+  *) echo "STAGE: collect | more | train | perception | compose | finetune | eval | methods, not $STAGE" >&2; exit 2 ;;
 esac
