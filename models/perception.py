@@ -183,9 +183,6 @@ def compose(teacher, perception, out) -> Path:
     from .checkpoint import load_checkpoint, save_checkpoint
     from .data import render_record
     model, atok, itok, cfg = load_checkpoint(teacher)
-    if not model.cfg.object_slots:
-        raise ValueError(f"{teacher} reads no object rows (object_slots 0); valid: an object-token teacher "
-                         "(models/checkpoints/libero_long/teacher)")
     stage = load_perception(perception)
     composed = with_perception(model, stage, itok)
     rec = json.loads((Path(perception) / "perception.json").read_text())["record"]
@@ -236,6 +233,12 @@ def load_frames(path, every: int):
     return out, instructions, len(demos)
 
 
+def slot_errors_cm(rows, true: np.ndarray) -> np.ndarray:
+    """Perceived rows against the true ones (N, slots, 13): the 3-D position error of every occupied slot, in cm."""
+    occ = true[..., 0] > 0
+    return 100 * np.linalg.norm((np.asarray(rows)[..., 1:4] - true[..., 1:4])[occ], axis=-1)
+
+
 def position_error_cm(model: ObjectPerception, data: dict, idx: np.ndarray, batch: int = 256) -> np.ndarray:
     """Per occupied slot of the frames `idx`: the 3-D error of the predicted position, in centimetres."""
     errs = []
@@ -243,9 +246,7 @@ def position_error_cm(model: ObjectPerception, data: dict, idx: np.ndarray, batc
     for s in range(0, len(idx), batch):
         j = idx[s:s + batch]
         rows = model.rows(*(torch.from_numpy(data[k][j]) for k in ("image", "wrist_image", "proprio", "task")))
-        o = data["objects"][j]
-        occ = o[..., 0] > 0
-        errs.append(100 * np.linalg.norm((rows[..., 1:4].numpy() - o[..., 1:4])[occ], axis=-1))
+        errs.append(slot_errors_cm(rows.numpy(), data["objects"][j]))
     model.train()
     return np.concatenate(errs)
 
@@ -262,7 +263,7 @@ def main(argv=None) -> None:
         print(f"saved {compose(a.teacher, a.perception, a.out)}")
         return
     from models.data import object_stats, render_record
-    from models.train import split_demos
+    from models.train import git_rev, split_demos
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="demonstration files with image, wrist_image and objects")
     p.add_argument("--out", required=True)
@@ -314,15 +315,15 @@ def main(argv=None) -> None:
         print(f"resumed at step {step}")
     g = np.random.default_rng(a.seed + step)
     target_all = torch.from_numpy(data["objects"][..., 1:][..., POSE]).float()
-    has_joint = torch.from_numpy(data["objects"][..., 12] > 0)
+    # loss weight per number: occupied slots only, and the joint only where the object has one
+    weight_all = torch.from_numpy(data["objects"][..., 0] > 0).float()[..., None].repeat(1, 1, len(POSE))
+    weight_all[..., 7] *= torch.from_numpy(data["objects"][..., 12] > 0).float()
     train_t0, running = time.time(), []
     while step < a.steps:
         j = g.choice(train_idx, a.batch)
         pred = model(*(torch.from_numpy(data[k][j]) for k in ("image", "wrist_image", "proprio", "task")))
         target = (target_all[j] - model.pose_mean) / model.pose_std
-        o = torch.from_numpy(data["objects"][j])
-        w = (o[..., 0] > 0).float()[..., None].expand(-1, -1, len(POSE)).clone()
-        w[..., 7] *= has_joint[j].float()
+        w = weight_all[j]
         loss = (F.smooth_l1_loss(pred, target, reduction="none", beta=0.1) * w).sum() / w.sum().clamp_min(1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -347,11 +348,7 @@ def main(argv=None) -> None:
               "train_frames": int(len(train_idx)), "steps": a.steps, "batch": a.batch, "lr": a.lr,
               "threads": a.threads, "load_s": round(load_s, 1), "train_wall_s": round(time.time() - train_t0, 1),
               "history": history, "n_params": sum(p.numel() for p in model.parameters())}
-    try:
-        import subprocess
-        record["git_rev"] = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        pass
+    record["git_rev"] = git_rev()
     save_perception(a.out, model, record)
     print(f"saved {a.out}")
 

@@ -4,11 +4,6 @@ It says what a camera policy's perception must reach: a pixel policy is at best 
 
     python scripts/object_noise_tolerance.py OUT_DIR SIGMA_CM[,SIGMA_CM...] [--episodes A-B] [--mode call|episode]
         [--model teacher] [--workers 2]
-    python scripts/object_noise_tolerance.py OUT_DIR 0 --mode perception --perception models/checkpoints/libero_long/perception_pixels
-
-`perception` replaces every object row by what a perception stage (models/perception.py) reads from the agent view
-and wrist frames (rendered for it; the policy never sees the true rows, which only score the stage's error,
-pos_err_cm: the median over the episode's calls and objects).
 
 SIGMA_CM is the standard deviation per axis in centimetres (the 3-D error's median is about 1.54 x it). `call`
 draws a fresh error at every policy call (perception noise), `episode` one offset per object per episode (a
@@ -30,30 +25,6 @@ import numpy as np
 
 sys.path.insert(0, ".")
 POS, REL = slice(1, 4), slice(8, 11)     # suites/libero_long/env.py object_rows: kind, pos(3), quat(4), pos - hand(3)
-
-
-class PerceivedObjects:
-    """A policy that sees the object rows a perception stage reads from the frames, not the simulator's."""
-
-    def __init__(self, policy, perception):
-        self.policy, self.perception = policy, perception
-        self.task, self.errors = None, []
-
-    def __getattr__(self, name):
-        return getattr(self.policy, name)
-
-    def reset(self, task, episode_seed: int = 0) -> None:
-        self.task, self.errors = self.perception.task_index(task.instruction), []
-        self.policy.reset(task, episode_seed)
-
-    def act(self, obs):
-        import torch
-        frames = [torch.from_numpy(np.asarray(obs[k])[None]) for k in ("image", "wrist_image", "proprio")]
-        rows = self.perception.rows(*frames, torch.tensor([self.task]))[0].numpy()
-        true = np.asarray(obs["objects"])
-        occupied = true[:, 0] > 0
-        self.errors.append(100 * np.linalg.norm((rows[:, POS] - true[:, POS])[occupied], axis=-1))
-        return self.policy.act({**{k: obs[k] for k in obs.keys()}, "objects": rows})
 
 
 class NoisyObjects:
@@ -88,12 +59,9 @@ class NoisyObjects:
 _W: dict = {}      # per worker process: the suite, the policy (built once), environments by task
 
 
-def _init_worker(model: str, perception: str | None) -> None:
+def _init_worker(model: str) -> None:
     import torch
     torch.set_num_threads(1)
-    if perception:
-        from models.perception import load_perception
-        _W["perception"] = load_perception(perception)
     from bench.methods import parse_method
     from bench.worker import build_policy
     from suites import get_suite
@@ -107,18 +75,12 @@ def _run(job):
     sigma_cm, mode, model, task_name, episode = job
     suite, envs = _W["suite"], _W["envs"]
     task = suite.task(task_name)
-    perception = _W.get("perception")
     if task_name not in envs:
-        envs[task_name] = task.make_env(**({"image_size": perception.cfg["image_size"], "wrist": True}
-                                           if perception else {}))
+        envs[task_name] = task.make_env()
     seed = suite.seed(task_name, "eval", episode)
-    if perception:
-        policy = PerceivedObjects(_W["policy"], perception)
-    else:
-        policy = NoisyObjects(_W["policy"], sigma_cm / 100.0, mode) if sigma_cm > 0 else _W["policy"]
+    policy = NoisyObjects(_W["policy"], sigma_cm / 100.0, mode) if sigma_cm > 0 else _W["policy"]
     ep, _ = run_episode(envs[task_name], policy, task, seed, warmup_calls=0)
-    err = f"{np.median(np.concatenate(policy.errors)):.2f}" if perception and policy.errors else ""
-    return {"pos_err_cm": err, "sigma_cm": sigma_cm, "mode": mode, "model": model, "task": task_name, "episode": episode, "seed": seed,
+    return {"sigma_cm": sigma_cm, "mode": mode, "model": model, "task": task_name, "episode": episode, "seed": seed,
             "success": int(ep["success"]), "subgoals": ep["subgoals"], "steps": ep["steps"],
             "error": ep["error"].splitlines()[0] if ep["error"] else ""}
 
@@ -128,8 +90,7 @@ def main(argv=None) -> int:
     ap.add_argument("out")
     ap.add_argument("sigmas", help="comma-separated standard deviations per axis, cm (0 = no error)")
     ap.add_argument("--episodes", default="0-9", help="evaluation initial states per task, A-B inclusive")
-    ap.add_argument("--mode", choices=("call", "episode", "perception"), default="call")
-    ap.add_argument("--perception", help="with --mode perception: a perception stage's folder (models/perception.py)")
+    ap.add_argument("--mode", choices=("call", "episode"), default="call")
     ap.add_argument("--model", default="teacher")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
@@ -140,11 +101,6 @@ def main(argv=None) -> int:
         ap.error(f"sigmas must be numbers (got {a.sigmas!r}) and --episodes A-B (got {a.episodes!r})")
     if any(s < 0 for s in sigmas) or lo < 0 or hi < lo:
         ap.error("sigmas must be >= 0 and --episodes A-B with 0 <= A <= B")
-    if (a.mode == "perception") != bool(a.perception):
-        ap.error("--mode perception and --perception FOLDER go together")
-    if a.mode == "perception" and sigmas != [0.0]:
-        ap.error("--mode perception adds no noise of its own: give sigmas 0")
-    model_label = a.model + (f"+{os.path.basename(a.perception.rstrip('/'))}" if a.perception else "")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from bench.summary import wilson
     from suites import get_suite
@@ -155,16 +111,12 @@ def main(argv=None) -> int:
     if os.path.exists(path):                 # resumable: episodes already written are not run again
         with open(path) as f:
             done = {(float(r["sigma_cm"]), r["mode"], r["model"], r["task"], int(r["episode"])) for r in csv.DictReader(f)}
-    jobs = [(s, a.mode, model_label, t, e) for s in sigmas for e in range(lo, hi + 1) for t in tasks
-            if (s, a.mode, model_label, t, e) not in done]
-    fields = ["sigma_cm", "mode", "model", "task", "episode", "seed", "success", "subgoals", "steps", "error",
-              "pos_err_cm"]
+    jobs = [(s, a.mode, a.model, t, e) for s in sigmas for e in range(lo, hi + 1) for t in tasks
+            if (s, a.mode, a.model, t, e) not in done]
+    fields = ["sigma_cm", "mode", "model", "task", "episode", "seed", "success", "subgoals", "steps", "error"]
     new = not os.path.exists(path)
-    if not new:                              # a file written before pos_err_cm existed keeps its columns
-        with open(path) as f:
-            fields = next(csv.reader(f))
-    with open(path, "a", newline="") as f, Pool(a.workers, _init_worker, (a.model, a.perception)) as pool:
-        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+    with open(path, "a", newline="") as f, Pool(a.workers, _init_worker, (a.model,)) as pool:
+        w = csv.DictWriter(f, fieldnames=fields)
         if new:
             w.writeheader()
         for i, row in enumerate(pool.imap_unordered(_run, jobs, chunksize=1)):
@@ -173,7 +125,7 @@ def main(argv=None) -> int:
             print(f"{i + 1}/{len(jobs)} sigma {row['sigma_cm']} {row['task']} ep {row['episode']}: {row['success']}",
                   flush=True)
     with open(path) as f:
-        rows = [r for r in csv.DictReader(f) if r["mode"] == a.mode and r["model"] == model_label
+        rows = [r for r in csv.DictReader(f) if r["mode"] == a.mode and r["model"] == a.model
                 and lo <= int(r["episode"]) <= hi]
     for s in sorted({float(r["sigma_cm"]) for r in rows}):
         k = [int(r["success"]) for r in rows if float(r["sigma_cm"]) == s]

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, ".")
-from models.perception import load_perception  # noqa: E402
+from models.perception import load_perception, slot_errors_cm  # noqa: E402
 from suites.collect import load_demos  # noqa: E402
 from suites.libero_long.tasks import KINDS  # noqa: E402
 
@@ -39,7 +39,7 @@ for split, sel in (("held-out", val[:n]), ("training", train)):
         rows = stage.rows(*frames, torch.from_numpy(d["obs"]["proprio"][idx]).float(), task).numpy()
         true = d["obs"]["objects"][idx]
         occ = true[..., 0] > 0
-        err.append(100 * np.linalg.norm(rows[..., 1:4] - true[..., 1:4], axis=-1)[occ])
+        err.append(slot_errors_cm(rows, true))
         kind.append(true[..., 0][occ].astype(int))
         phase.append(np.broadcast_to((4 * np.arange(len(idx)) // len(idx))[:, None], occ.shape)[occ])
     table[split] = (np.concatenate(err), np.concatenate(kind), np.concatenate(phase))
