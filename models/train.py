@@ -168,7 +168,8 @@ def main(argv=None):
     ap.add_argument("--perceive", help="a perception stage (models/perception.py) that fills the object rows from the "
                                        "frames, frozen: the policy reads pixels, trained on the rows it will see")
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
-                                   "normalisation (e.g. to continue on more demonstrations); the model config must match")
+                                   "normalisation (e.g. to continue on more demonstrations); the model config must match, "
+                                   "or the checkpoint has no cameras and this run adds them (--obs with image)")
     ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0 = torch default)")
@@ -369,16 +370,46 @@ def warm_start(model, path, suite: str):
     init, atok, _, cfg = load_checkpoint(path, suite=suite)
     want, have = model.cfg.to_dict(), init.cfg.to_dict()
     diff = {k: (have[k], want[k]) for k in want if want[k] != have[k]}
-    if diff:
+    # the one change allowed: cameras added to a policy that had none (its image tokens join the prefix)
+    adds_cameras = bool(diff) and set(diff) <= set(CAMERA_FIELDS) and not (have["image_size"] or have["wrist_size"])
+    if diff and not adds_cameras:
         raise SystemExit(f"--init {path}: its model config differs from this run's: "
                          + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items())
-                         + "; valid: a checkpoint of this run's model config (flags and data as it was trained)")
-    model.load_state_dict(init.state_dict())
+                         + "; valid: a checkpoint of this run's model config (flags and data as it was trained), "
+                         "or one without cameras when this run adds them")
+    if adds_cameras:
+        add_cameras(model, init)
+    else:
+        model.load_state_dict(init.state_dict())
     rec = cfg.get("record", {})
     return atok, {"path": str(path), "git_rev": rec.get("git_rev"), "data": rec.get("data"),
                   "steps": rec["history"][-1]["step"] if rec.get("history") else None,
                   "hyper": rec.get("hyper"), "partial": rec.get("partial"),
+                  **({"cameras_added": model.cfg.n_image_tokens} if adds_cameras else {}),
                   **({"init_from": rec["init_from"]} if rec.get("init_from") else {})}   # the whole chain
+
+
+CAMERA_FIELDS = ("image_size", "wrist_size", "patch", "image_encoder")
+
+
+def add_cameras(model, init) -> None:
+    """`init`'s weights into `model`, which is `init` with image tokens added after its object tokens: every weight
+    is copied, the position embeddings after the new tokens move along with their positions, and the camera
+    encoders' output projections start at zero, so the image tokens enter as their positions alone and the
+    policy learns what to read from them."""
+    src, dst = init.state_dict(), model.state_dict()
+    at, n = init.cfg.perception.stop, model.cfg.n_image_tokens     # where the image tokens go, how many
+    for k, v in src.items():
+        if k == "pos_emb.weight":
+            dst[k][:at], dst[k][at + n:] = v[:at], v[at:]
+        else:
+            dst[k] = v
+    model.load_state_dict(dst)
+    with torch.no_grad():
+        for name in ("patch_in", "wrist_patch_in", "image_conv.proj", "wrist_conv.proj"):   # linear or conv stems
+            out = model.get_submodule(name) if hasattr(model, name.split(".")[0]) else None
+            if out is not None:
+                out.weight.zero_(), out.bias.zero_()
 
 
 def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):

@@ -14,7 +14,10 @@
 #   STAGE=perception  a perception stage on the same frames (models/perception.py): every object's pose from both
 #                  cameras through stride-4 spatial-softmax keypoints, trained on the object rows alone (6,000 steps of
 #                  batch 64, every 2nd frame, about 55 min alone at two threads)
+#                  V2=1: on the 1,056 demonstrations of both collections (the 8 files of collect and more), 8,000
+#                  steps, models/checkpoints/libero_long/perception_pixels_v2
 #   STAGE=compose  the object teacher with that stage inside it: models/checkpoints/libero_long/teacher_perceived
+#                  (V2=1: with perception_pixels_v2, models/checkpoints/libero_long/teacher_perceived_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
 #                  models/checkpoints/libero_long/teacher_perceived_ft
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
@@ -28,6 +31,8 @@ T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_c
 D=data/libero_long_cam128_wrist
 DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
 OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
+if [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
+P=models/checkpoints/libero_long/perception_pixels$V
 M=$(basename "$OUT")
 case $STAGE in
   collect|more)
@@ -46,11 +51,11 @@ case $STAGE in
       --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr ${LR:-1e-3} --threads 2 \
       --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${INIT:+--init "$INIT"} ${RESUME:+--resume} ;;
   perception)
-    python -m models.perception --data "$DATA" --out models/checkpoints/libero_long/perception_pixels \
-      --steps ${STEPS:-6000} --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
+    python -m models.perception --data "$PDATA" --out $P \
+      --steps ${STEPS:-$PSTEPS} --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
   compose)
     python -m models.perception compose --teacher models/checkpoints/libero_long/teacher \
-      --perception models/checkpoints/libero_long/perception_pixels --out models/checkpoints/libero_long/teacher_perceived ;;
+      --perception $P --out models/checkpoints/libero_long/teacher_perceived$V ;;
   finetune)
     python -m models.train --suite libero_long --data "$DATA" --obs objects,proprio \
       --perceive models/checkpoints/libero_long/perception_pixels --init models/checkpoints/libero_long/teacher_perceived \

@@ -443,8 +443,27 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
                 "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "2", "--eval-every", "2",
                 "--save-every", "0", "--threads", "1", "--val-share", "0", "--obs", "objects,proprio",
                 "--perceive", str(tmp_path / "perc")])
+    # image tokens added to it (--init of a policy without cameras): its weights carried over, the positions
+    # after the new tokens moved with them, the camera encoders starting at zero
+    train.main(["--suite", "libero_long", "--data", str(out), "--out", str(tmp_path / "seen_img"), "--d-model", "32",
+                "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "1", "--eval-every", "1", "--lr", "1e-12",
+                "--save-every", "0", "--threads", "1", "--val-share", "0", "--obs", "objects,proprio,image,wrist_image",
+                "--image-encoder", "conv", "--patch", "16", "--perceive", str(tmp_path / "perc"),
+                "--init", str(tmp_path / "seen")])
+    from safetensors.torch import load_file
+    w0, w1 = load_file(str(tmp_path / "seen/model.safetensors")), load_file(str(tmp_path / "seen_img/model.safetensors"))
+    at, n = load_checkpoint(tmp_path / "seen")[0].cfg.perception.stop, 2 * (32 // 16) ** 2
+    assert all(torch.allclose(w0[k], w1[k], atol=1e-6) for k in w0 if k != "pos_emb.weight")
+    assert torch.allclose(w0["pos_emb.weight"][:at], w1["pos_emb.weight"][:at], atol=1e-6)
+    assert torch.allclose(w0["pos_emb.weight"][at:], w1["pos_emb.weight"][at + n:], atol=1e-6)
+    assert w1["image_conv.proj.weight"].abs().max() < 1e-6 and w1["wrist_conv.proj.weight"].abs().max() < 1e-6
+    img = json.loads((tmp_path / "seen_img/config.json").read_text())["record"]["init_from"]
+    assert img["cameras_added"] == n and img["path"] == str(tmp_path / "seen")
     bad = ["--suite", "libero_long", "--data", str(out), "--out", str(tmp_path / "bad"), "--steps", "1"]
     capsys.readouterr()
+    assert train.main([*bad, "--obs", "objects,proprio,image", "--val-share", "0", "--layers", "1", "--heads", "2",
+                       "--d-model", "16", "--perceive", str(tmp_path / "perc"), "--init", str(tmp_path / "seen")]) == 2
+    assert "d_model 32 there vs 16 here" in capsys.readouterr().err     # other changes than cameras are refused
     assert train.main([*bad, "--obs", "proprio", "--perceive", str(tmp_path / "perc")]) == 2
     assert "--perceive fills the object rows" in capsys.readouterr().err
     assert train.main([*bad, "--obs", "objects,proprio", "--perceive", str(tmp_path / "none")]) == 2
@@ -455,7 +474,6 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     assert cfg["record"]["hyper"]["aux_objects"] == 0.5 and "aux_objects_loss" in cfg["record"]["history"][-1]
     assert cfg["model"]["object_slots"] == 0                  # the probe's target is not the policy's input
     # with the probe, an interrupted training resumes bit for bit too (its weights are in the training state)
-    from safetensors.torch import load_file
     common = ["--suite", "libero_long", "--data", str(out), "--d-model", "32", "--layers", "1", "--heads", "2",
               "--batch", "8", "--steps", "4", "--eval-every", "2", "--save-every", "2", "--threads", "1",
               "--val-share", "0", "--obs", "image,proprio", "--aux-objects", "1", "--state", str(tmp_path / "s.pt")]
