@@ -1,6 +1,7 @@
-"""FastV: greedy AR on a prefix whose perception tokens were pruned once, at prefill, after layer K.
+"""FastV: greedy AR on a prefix whose visual tokens were pruned once, at prefill, after layer K.
 
-Perception tokens are ranked by the head-averaged attention the last prefix token pays them at layer K-1; layers
+Visual tokens are the model's `visual` positions (optional in the contract; default its `perception` positions):
+a model with image tokens prunes those, and keeps object tokens beside them. They are ranked by the head-averaged attention the last prefix token pays them at layer K-1; layers
 >= K keep only the top (1 - ratio) share (original positions kept). Action tokens decoded later attend to the pruned
 cache; nothing is re-pruned on later multi-token blocks (a pitfall of one public implementation).
 """
@@ -24,7 +25,7 @@ def prune_select(perception: slice, ratio: float):
 
 
 def prefill_fastv(model, prefix, k: int = 2, ratio: float = 0.5, **_):
-    return model.prefill(prefix, prune=(k, prune_select(model.perception, ratio)))
+    return model.prefill(prefix, prune=(k, prune_select(getattr(model, "visual", model.perception), ratio)))
 
 
 def _valid_layer(k, model):
@@ -34,7 +35,7 @@ def _valid_layer(k, model):
 FASTV = register(Decoder(
     "fastv", lambda model, pre, n, **o: decode_ar(model, pre, n), prefill=prefill_fastv,
     options={"k": Option(int, 2, _valid_layer, "an integer layer 1..n_layers-1 (layers >= k see pruned tokens)",
-                         "layer after which perception tokens are pruned"),
+                         "layer after which visual tokens are pruned"),
              "ratio": Option(float, 0.5, lambda v, m: 0.0 <= v < 1.0, "a float in [0, 1)",
-                             "share of perception tokens pruned")},
+                             "share of visual tokens pruned")},
     help="AR on a FastV-pruned prefix (pruned once, at prefill)"))

@@ -90,6 +90,13 @@ class ModelConfig:
         return slice(self.instr_len, self.instr_len + self.n_state_tokens + self.object_slots + self.n_image_tokens)
 
     @property
+    def visual(self) -> slice:
+        """Prefix positions FastV prunes: the image tokens (pixels, as FastV prunes a VLM's patches), or every
+        perception token when the model has no camera. A model with object and image tokens keeps its objects."""
+        p = self.perception
+        return slice(p.stop - self.n_image_tokens, p.stop) if self.n_image_tokens else p
+
+    @property
     def cameras(self) -> dict[str, slice]:
         """Prefix positions of each camera's tokens, by observation key (what token reuse compares frame by frame)."""
         out, at = {}, self.instr_len + self.n_state_tokens + self.object_slots
@@ -322,6 +329,10 @@ class TokenModel(nn.Module):
     @property
     def perception(self) -> slice:
         return self.cfg.perception
+
+    @property
+    def visual(self) -> slice:
+        return self.cfg.visual
 
     @property
     def action_dim(self) -> int:

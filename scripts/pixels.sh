@@ -20,11 +20,15 @@
 #                  (V2=1: with perception_pixels_v2, models/checkpoints/libero_long/teacher_perceived_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
 #                  models/checkpoints/libero_long/teacher_perceived_ft
+#   STAGE=images   the composed policy with both cameras' image tokens added to its prefix (train --init adds them,
+#                  their encoders starting at zero), trained on the rows its frozen stage perceives, no random shifts
+#                  (the stage reads the same frames and was trained unshifted): teacher_perceived${V}_img, so that
+#                  FastV and token reuse prune pixels on a policy that succeeds
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
 set -euo pipefail
-STAGE=${STAGE:?STAGE: collect | more | train | perception | compose | finetune | eval | methods}
+STAGE=${STAGE:?STAGE: collect | more | train | perception | compose | finetune | images | eval | methods}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 T1=can_and_milk_in_bin,cube_and_lemon_on_plate,stack_red_on_green_and_bread_in_bin,stack_three_cubes,open_drawer_and_put_cube_in
 T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_can_on_plate,bread_on_plate_and_milk_in_bin,red_cube_on_plate_and_blue_on_red
@@ -61,6 +65,11 @@ case $STAGE in
       --perceive models/checkpoints/libero_long/perception_pixels --init models/checkpoints/libero_long/teacher_perceived \
       --steps ${STEPS:-2000} --batch 64 --lr ${LR:-3e-4} --threads 2 --val-share 0.05 --eval-every 500 --save-every 250 \
       --out models/checkpoints/libero_long/teacher_perceived_ft ${RESUME:+--resume} ;;
+  images)
+    python -m models.train --suite libero_long --data "$DATA" --obs objects,proprio,image,wrist_image \
+      --image-encoder conv --patch 16 --perceive $P --init models/checkpoints/libero_long/teacher_perceived$V \
+      --steps ${STEPS:-2000} --batch 64 --lr ${LR:-1e-4} --threads 2 --val-share 0.05 --eval-every 500 \
+      --save-every 250 --out models/checkpoints/libero_long/teacher_perceived${V}_img ${RESUME:+--resume} ;;
   eval)
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
       --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
@@ -74,5 +83,5 @@ case $STAGE in
       "fastv(k=2,ratio=0.25)@$M" "fastv(k=2,ratio=0.5)@$M" "fastv(k=2,ratio=0.75)@$M" \
       "token_reuse(exact=True)@$M" "token_reuse(threshold=0.0)@$M" "token_reuse(threshold=2.0)@$M" \
       "token_reuse(threshold=8.0)@$M" ;;
-  *) echo "STAGE: collect | more | train | perception | compose | finetune | eval | methods, not $STAGE" >&2; exit 2 ;;
+  *) echo "STAGE: collect | more | train | perception | compose | finetune | images | eval | methods, not $STAGE" >&2; exit 2 ;;
 esac

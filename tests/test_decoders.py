@@ -83,9 +83,10 @@ def test_fastv_ratio_zero_equals_ar(size):
 
 def test_fastv_prunes_once_at_prefill():
     m = random_model("3m", 0.02, seed=5, image_size=16, patch=4)
-    n_perc = m.perception.stop - m.perception.start
+    # 13 state tokens and 16 image tokens: FastV prunes pixels, 8 of the 16, and keeps every state token
+    assert m.perception.stop - m.perception.start == 29 and m.visual == slice(m.perception.stop - 16, m.perception.stop)
     logits, cache = get_decoder("fastv").prefill(m, random_prefix(m.cfg, 2), k=2, ratio=0.5)
-    pruned = round(0.5 * n_perc)          # 29 perception tokens: 14 pruned, 15 kept
+    pruned = 8
     assert cache.offset == [0, 0, pruned, pruned]
     assert cache.length == m.cfg.prefix_len
     res = get_decoder("fastv").decode(m, (logits, cache), m.tokens_per_chunk)
