@@ -16,8 +16,8 @@
 #                  batch 64, every 2nd frame, about 55 min alone at two threads)
 #                  V2=1: on the 1,056 demonstrations of both collections (the 8 files of collect and more), 8,000
 #                  steps, models/checkpoints/libero_long/perception_pixels_v2
-#   STAGE=compose  the object teacher with that stage inside it: models/checkpoints/libero_long/teacher_perceived
-#                  (V2=1: with perception_pixels_v2, models/checkpoints/libero_long/teacher_perceived_v2)
+#   STAGE=compose  the object teacher and its CEED student with that stage inside them:
+#                  models/checkpoints/libero_long/{teacher,student}_perceived (V2=1: with perception_pixels_v2, *_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
 #                  models/checkpoints/libero_long/teacher_perceived_ft
 #   STAGE=images   the composed policy with both cameras' image tokens added to its prefix (train --init adds them,
@@ -58,8 +58,10 @@ case $STAGE in
     python -m models.perception --data "$PDATA" --out $P \
       --steps ${STEPS:-$PSTEPS} --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
   compose)
-    python -m models.perception compose --teacher models/checkpoints/libero_long/teacher \
-      --perception $P --out models/checkpoints/libero_long/teacher_perceived$V ;;
+    for m in teacher student; do
+      python -m models.perception compose --teacher models/checkpoints/libero_long/$m \
+        --perception $P --out models/checkpoints/libero_long/${m}_perceived$V
+    done ;;
   finetune)
     python -m models.train --suite libero_long --data "$DATA" --obs objects,proprio \
       --perceive models/checkpoints/libero_long/perception_pixels --init models/checkpoints/libero_long/teacher_perceived \
