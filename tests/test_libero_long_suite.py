@@ -459,6 +459,19 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     assert w1["image_conv.proj.weight"].abs().max() < 1e-6 and w1["wrist_conv.proj.weight"].abs().max() < 1e-6
     img = json.loads((tmp_path / "seen_img/config.json").read_text())["record"]["init_from"]
     assert img["cameras_added"] == n and img["path"] == str(tmp_path / "seen")
+    # it reads frames for both its image tokens and its stage; FastV prunes its pixels, not its object tokens
+    from decoders import get_decoder
+    m, atok, itok = load_checkpoint(tmp_path / "seen_img")[:3]
+    assert m.visual == slice(at, at + n) and m.perception.stop == at + n
+    pol = TokenPolicy(m, atok, itok, "ar")
+    assert pol.keys == ["proprio", "image", "wrist_image"] and pol.env_kwargs == {"image_size": 32, "wrist": True}
+    pre = {"instruction": torch.as_tensor(np.stack([itok.encode(load_demos(out)[0]["instruction"])])),
+           **{k: torch.from_numpy(demo[k][:1]) for k in ("image", "wrist_image")},
+           "proprio": torch.from_numpy(demo["proprio"][:1]).float()}
+    assert get_decoder("ar").run(m, pre)[0].tokens.shape == (1, m.tokens_per_chunk)
+    from decoders.fastv import prune_select
+    keep = prune_select(m.visual, 0.5)(torch.rand(1, m.cfg.prefix_len))[0].tolist()
+    assert len(keep) == m.cfg.prefix_len - n // 2 and set(range(at)) <= set(keep)     # every object token kept
     bad = ["--suite", "libero_long", "--data", str(out), "--out", str(tmp_path / "bad"), "--steps", "1"]
     capsys.readouterr()
     assert train.main([*bad, "--obs", "objects,proprio,image", "--val-share", "0", "--layers", "1", "--heads", "2",
