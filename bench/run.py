@@ -67,7 +67,8 @@ def parse_args(argv):
     ap.add_argument("--sigma", type=int, help="early exit point (early_exit, ceed)")
     ap.add_argument("--init", help="Jacobi initial guess: random | zeros")
     ap.add_argument("--fastv-k", type=int, help="FastV layer K")
-    ap.add_argument("--fastv-ratio", type=float, help="FastV share of visual tokens pruned (image tokens, or all perception tokens without a camera)")
+    ap.add_argument("--fastv-ratio", type=float,
+                    help="FastV share of visual tokens pruned (image tokens, or all perception tokens without a camera)")
     ap.add_argument("--model", help="teacher | student | a checkpoint folder (default: see --list)")
     ap.add_argument("--tasks", help="comma-separated task names (default: all tasks of the suite)")
     ap.add_argument("--episodes", type=int_at_least(1), default=10, help="evaluation episodes per task")

@@ -405,11 +405,11 @@ def add_cameras(model, init) -> None:
         else:
             dst[k] = v
     model.load_state_dict(dst)
+    stem_outputs = {"patch_in", "wrist_patch_in", "image_conv.proj", "wrist_conv.proj"}    # linear or conv stems
     with torch.no_grad():
-        for name in ("patch_in", "wrist_patch_in", "image_conv.proj", "wrist_conv.proj"):   # linear or conv stems
-            out = model.get_submodule(name) if hasattr(model, name.split(".")[0]) else None
-            if out is not None:
-                out.weight.zero_(), out.bias.zero_()
+        for name, module in model.named_modules():
+            if name in stem_outputs:
+                module.weight.zero_(), module.bias.zero_()
 
 
 def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):

@@ -86,7 +86,7 @@ class ModelConfig:
 
     @property
     def perception(self) -> slice:
-        """Prefix positions holding perception tokens (what FastV may prune)."""
+        """Prefix positions holding perception tokens (state, object and image tokens)."""
         return slice(self.instr_len, self.instr_len + self.n_state_tokens + self.object_slots + self.n_image_tokens)
 
     @property

@@ -37,8 +37,8 @@ stage = load_perception(folder)
 def demos_of(stage_folder):
     """A stage's demonstrations and the (file, name) keys of those it trained on."""
     rec = json.load(open(f"{stage_folder}/perception.json"))["record"]
-    ds = load_demos(rec["data"], obs_keys=["proprio", "objects"])
-    return ds, {(d["file"], d["name"]) for i, d in enumerate(ds) if i not in set(rec["val_demos"])}, rec
+    ds, val = load_demos(rec["data"], obs_keys=["proprio", "objects"]), set(rec["val_demos"])
+    return ds, {(d["file"], d["name"]) for i, d in enumerate(ds) if i not in val}, rec
 
 
 demos, trained, rec = demos_of(folder)
@@ -47,7 +47,8 @@ own = np.setdiff1d(np.arange(len(demos)), val)     # the demonstrations this sta
 if a.heldout_of:
     other, other_trained, _ = demos_of(a.heldout_of)
     pool = {(d["file"], d["name"]): d for d in demos + other}          # one order whichever stage is evaluated
-    both_held = [pool[k] for k in sorted(pool) if k not in other_trained | trained]
+    either_trained = other_trained | trained
+    both_held = [pool[k] for k in sorted(pool) if k not in either_trained]
     if not both_held:
         sys.exit(f"no demonstration is held out of both {folder} and {a.heldout_of}")
     demos = demos + both_held
