@@ -2,9 +2,9 @@
 # Issue 27: a LIBERO-Long-like policy that sees only pixels (agent view + wrist camera at 128 px), proprioception and
 # the instruction, then every decoder and the visual-token methods on its image tokens. Every step resumes if
 # interrupted (collection, training, runs).
-#   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean per task (50 for the first two tasks of
-#                  each half, collected before the count was lowered) and 20 DART per task, two processes on disjoint
-#                  task halves (about 35 min on a 2-core AMD EPYC; 556 demonstrations, 137 k frames per camera)
+#   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean and 20 DART per task, two processes on
+#                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (the first collection held
+#                  556: 36 more clean ones of one task, collected before the count was lowered to 30)
 #   STAGE=more     the same collection on fresh layouts (seeds from 2000 / 3000), files ${D}_more_*.hdf5
 #   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
 #                  object-pose probe as a training-only loss (weight 1), 4,000 steps of batch 64 at two threads
@@ -23,7 +23,7 @@
 #   STAGE=images   the composed policy with both cameras' image tokens added to its prefix (train --init adds them,
 #                  their encoders starting at zero), trained on the rows its frozen stage perceives, no random shifts
 #                  (the stage reads the same frames and was trained unshifted): teacher_perceived${V}_img, so that
-#                  FastV and token reuse prune pixels on a policy that succeeds
+#                  FastV and token reuse prune pixels on a policy that succeeds (2,000 steps: 59 min alone)
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
