@@ -3,8 +3,8 @@
 Visual tokens are the model's `visual` positions (optional in the contract; default its `perception` positions):
 a model with image tokens prunes those, and keeps object tokens beside them. They are ranked by the head-averaged
 attention the last prefix token pays them at layer K-1; layers >= K keep only the top (1 - ratio) share (original
-positions kept). Action tokens decoded later attend to the pruned
-cache; nothing is re-pruned on later multi-token blocks (a pitfall of one public implementation).
+positions kept). Action tokens decoded later attend to the pruned cache; nothing is re-pruned on later multi-token
+blocks (a pitfall of one public implementation).
 """
 from __future__ import annotations
 

@@ -4,7 +4,7 @@
 # interrupted (collection, training, runs).
 #   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean and 20 DART per task, two processes on
 #                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (the first collection held
-#                  556: 36 more clean ones of one task, collected before the count was lowered to 30)
+#                  556: 20 + 20 + 16 more clean ones of three tasks, made before the count was lowered to 30)
 #   STAGE=more     the same collection on fresh layouts (seeds from 2000 / 3000), files ${D}_more_*.hdf5
 #   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
 #                  object-pose probe as a training-only loss (weight 1), 4,000 steps of batch 64 at two threads
