@@ -195,6 +195,19 @@ def compose(teacher, perception, out) -> Path:
     return save_checkpoint(out, composed.eval(), atok, itok, record)
 
 
+def init_from(model: ObjectPerception, path) -> None:
+    """`model`'s weights and normalisation from the stage at `path`; only parameters that stage lacks (FiLM's) keep
+    their initial values, so an added FiLM starts as that stage."""
+    stage = load_perception(path)
+    for key in ("instructions", "keypoints", "width", "hidden", "slots", "image_size", "wrist_size"):
+        if stage.cfg[key] != model.cfg[key]:
+            raise ValueError(f"--init {path}: {key} differ ({stage.cfg[key]!r} there, {model.cfg[key]!r} here); valid: "
+                             "a stage of the same tasks (the same data files' instructions in order) and sizes")
+    missing, unexpected = model.load_state_dict(stage.state_dict(), strict=False)
+    if unexpected or any(".film." not in k for k in missing):
+        raise ValueError(f"--init {path}: not a stage of this architecture (missing {missing}, unexpected {unexpected})")
+
+
 def load_frames(path, every: int):
     """Every `every`-th frame of each demonstration: agent and wrist frames, proprio, object rows, task and demo
     index per frame, plus the demonstrations' instructions in order of first appearance."""
@@ -275,6 +288,8 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--hidden", type=int, default=512)
     p.add_argument("--film", action="store_true", help="condition both cameras' last conv blocks on the task (FiLM)")
+    p.add_argument("--init", help="start from this stage's weights and normalisation (the same tasks, keypoints and "
+                   "width); parameters it lacks (--film's, which start at zero) start as new")
     p.add_argument("--val-share", type=float, default=0.05, help="held-out demonstrations (models.train's split)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -304,6 +319,8 @@ def main(argv=None) -> None:
     with torch.no_grad():
         model.pose_mean.copy_(mean[POSE]), model.pose_std.copy_(std[POSE])
         model.proprio_mean.copy_(tr_pro.mean(0)), model.proprio_std.copy_(tr_pro.std(0).clamp_min(1e-3))
+    if a.init:
+        init_from(model, a.init)
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, a.lr, total_steps=a.steps, pct_start=0.05)
     state_file = Path(a.state or Path("runs/train") / f"perception_{Path(a.out).name}.pt")
@@ -343,7 +360,7 @@ def main(argv=None) -> None:
             state_file.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                         "step": step, "history": history}, state_file)
-    record = {"data": a.data, "render": render_record(a.data),
+    record = {"data": a.data, "render": render_record(a.data), "init": a.init, "film": a.film,
               "n_demos": n_demos, "val_demos": val.tolist(), "frames_every": a.every,
               "train_frames": int(len(train_idx)), "steps": a.steps, "batch": a.batch, "lr": a.lr,
               "threads": a.threads, "load_s": round(load_s, 1), "train_wall_s": round(time.time() - train_t0, 1),

@@ -6,6 +6,10 @@
 #                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (the first collection held
 #                  556: 20 + 20 + 16 more clean ones of three tasks, made before the count was lowered to 30)
 #   STAGE=more     the same collection on fresh layouts (seeds from 2000 / 3000), files ${D}_more_*.hdf5
+#   STAGE=layouts  50 clean demonstrations per task on layouts no earlier stage saw (seeds from 4000), files
+#                  ${D}_layouts_*.hdf5, for V3's perception stage (46 min alone)
+#   STAGE=heldout  3 clean demonstrations per task from seed 7000, files ${D}_heldout_*.hdf5: no stage trains on
+#                  them (scripts/perception_error.py --demos; 2 min)
 #   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
 #                  object-pose probe as a training-only loss (weight 1), 4,000 steps of batch 64 at two threads
 #                  (about 70 min alone on that machine; 13.5 GB of frames in memory). A continuation from it:
@@ -16,6 +20,8 @@
 #                  batch 64, every 2nd frame, about 55 min alone at two threads)
 #                  V2=1: on the 1,056 demonstrations of both collections (the 8 files of collect and more), 8,000
 #                  steps, models/checkpoints/libero_long/perception_pixels_v2
+#                  V3=1: perception_pixels_v2 trained further on the 500 demonstrations of collect and the 500 of
+#                  layouts (2,500 steps at lr 2e-4), models/checkpoints/libero_long/perception_pixels_v3
 #   STAGE=compose  the object teacher and its CEED student with that stage inside them:
 #                  models/checkpoints/libero_long/{teacher,student}_perceived (V2=1: with perception_pixels_v2, *_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
@@ -28,14 +34,17 @@
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
 set -euo pipefail
-STAGE=${STAGE:?STAGE: collect | more | train | perception | compose | finetune | images | eval | methods}
+STAGE=${STAGE:?STAGE: collect | more | layouts | heldout | train | perception | compose | finetune | images | eval | methods}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 T1=can_and_milk_in_bin,cube_and_lemon_on_plate,stack_red_on_green_and_bread_in_bin,stack_three_cubes,open_drawer_and_put_cube_in
 T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_can_on_plate,bread_on_plate_and_milk_in_bin,red_cube_on_plate_and_blue_on_red
 D=data/libero_long_cam128_wrist
 DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
 OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
-if [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
+PINIT=; PLR=1e-3
+if [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5"; PSTEPS=2500; PLR=2e-4
+  PINIT=models/checkpoints/libero_long/perception_pixels_v2
+elif [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
 P=models/checkpoints/libero_long/perception_pixels$V
 M=$(basename "$OUT")
 case $STAGE in
@@ -50,13 +59,19 @@ case $STAGE in
     ( python -m suites.collect $cam $clean --demos 30 --tasks $T2 --out $D$S"_b.hdf5" &&
       python -m suites.collect $cam --demos 20 --tasks $T2 $dart --out $D$S"_dart_b.hdf5" ) &
     wait ;;
+  layouts|heldout)
+    cam="--suite libero_long --image-size 128 --wrist --no-progress"
+    if [ "$STAGE" = layouts ]; then n=50; off=4000; else n=3; off=7000; fi
+    python -m suites.collect $cam --seed-offset $off --demos $n --tasks $T1 --out $D"_"$STAGE"_a.hdf5" &
+    python -m suites.collect $cam --seed-offset $off --demos $n --tasks $T2 --out $D"_"$STAGE"_b.hdf5" &
+    wait ;;
   train)
     python -m models.train --suite libero_long --data "$DATA" --obs image,wrist_image,proprio --image-encoder conv \
       --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr ${LR:-1e-3} --threads 2 \
       --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${INIT:+--init "$INIT"} ${RESUME:+--resume} ;;
   perception)
-    python -m models.perception --data "$PDATA" --out $P \
-      --steps ${STEPS:-$PSTEPS} --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
+    python -m models.perception --data "$PDATA" --out $P ${PINIT:+--init $PINIT} \
+      --steps ${STEPS:-$PSTEPS} --lr $PLR --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
   compose)
     for m in teacher student; do
       python -m models.perception compose --teacher models/checkpoints/libero_long/$m \
@@ -85,5 +100,5 @@ case $STAGE in
       "fastv(k=2,ratio=0.25)@$M" "fastv(k=2,ratio=0.5)@$M" "fastv(k=2,ratio=0.75)@$M" \
       "token_reuse(exact=True)@$M" "token_reuse(threshold=0.0)@$M" "token_reuse(threshold=2.0)@$M" \
       "token_reuse(threshold=8.0)@$M" ;;
-  *) echo "STAGE: collect | more | train | perception | compose | finetune | images | eval | methods, not $STAGE" >&2; exit 2 ;;
+  *) echo "STAGE: collect | more | layouts | heldout | train | perception | compose | finetune | images | eval | methods, not $STAGE" >&2; exit 2 ;;
 esac

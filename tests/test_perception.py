@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.perception import ObjectPerception, SpatialSoftmax, load_perception, save_perception
+from models.perception import ObjectPerception, SpatialSoftmax, init_from, load_perception, save_perception
 
 
 def _cfg(size=32, slots=3):
@@ -63,6 +63,26 @@ def test_save_and_load_give_the_same_rows(tmp_path, film):
     assert torch.equal(m.rows(*args), back.rows(*args))
     with pytest.raises(FileNotFoundError, match="perception.json missing"):
         load_perception(tmp_path / "nothing")
+
+
+def test_init_from_a_plain_stage_adds_film_at_zero_and_refuses_other_tasks(tmp_path):
+    """--init: a FiLM stage started from a plain one reads the same rows until FiLM trains; other tasks are refused."""
+    torch.manual_seed(2)
+    plain = ObjectPerception(_cfg()).eval()
+    with torch.no_grad():
+        plain.pose_mean.fill_(0.2), plain.agent.net[0].weight.mul_(3)
+    save_perception(tmp_path / "p", plain, {"note": "test"})
+    filmed = ObjectPerception(_cfg() | {"film": True}).eval()
+    init_from(filmed, tmp_path / "p")
+    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
+    args = (img, img, torch.randn(2, 9), torch.tensor([0, 1]))
+    assert torch.equal(filmed.rows(*args), plain.rows(*args))
+    with torch.no_grad():
+        filmed.agent.film.weight.normal_(0, 0.5)
+    assert not torch.equal(filmed.rows(*args), plain.rows(*args))
+    other = ObjectPerception(_cfg() | {"instructions": ["put the cube in", "stack the cubes"]})
+    with pytest.raises(ValueError, match="instructions differ .* valid: a stage of the same tasks"):
+        init_from(other, tmp_path / "p")
 
 
 @pytest.mark.parametrize("film", [False, True])
