@@ -6,8 +6,8 @@
 #                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (the first collection held
 #                  556: 20 + 20 + 16 more clean ones of three tasks, made before the count was lowered to 30)
 #   STAGE=more     the same collection on fresh layouts (seeds from 2000 / 3000), files ${D}_more_*.hdf5
-#   STAGE=layouts  50 clean demonstrations per task on layouts no earlier stage saw (seeds from 4000), files
-#                  ${D}_layouts_*.hdf5, for V3's perception stage (46 min alone)
+#   STAGE=layouts  50 clean demonstrations per task on layouts no earlier stage saw (seeds from 4000), three
+#                  processes, files ${D}_layouts_{a,b,c}.hdf5, for V3's perception stage (35 min on that machine)
 #   STAGE=heldout  3 clean demonstrations per task from seed 7000, files ${D}_heldout_*.hdf5: no stage trains on
 #                  them (scripts/perception_error.py --demos; 2 min)
 #   STAGE=train    behaviour cloning: conv stem of stride 16 (64 tokens per camera), random shifts of 8 px, the
@@ -21,7 +21,8 @@
 #                  V2=1: on the 1,056 demonstrations of both collections (the 8 files of collect and more), 8,000
 #                  steps, models/checkpoints/libero_long/perception_pixels_v2
 #                  V3=1: perception_pixels_v2 trained further on the 500 demonstrations of collect and the 500 of
-#                  layouts (2,500 steps at lr 2e-4), models/checkpoints/libero_long/perception_pixels_v3
+#                  layouts (2,500 steps at lr 2e-4; frames loaded in 212 s, 1,068 s of training at two threads),
+#                  models/checkpoints/libero_long/perception_pixels_v3
 #   STAGE=compose  the object teacher and its CEED student with that stage inside them:
 #                  models/checkpoints/libero_long/{teacher,student}_perceived (V2=1: with perception_pixels_v2, *_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
@@ -42,7 +43,7 @@ D=data/libero_long_cam128_wrist
 DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
 OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
 PINIT=; PLR=1e-3
-if [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5"; PSTEPS=2500; PLR=2e-4
+if [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=2500; PLR=2e-4
   PINIT=models/checkpoints/libero_long/perception_pixels_v2
 elif [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
 P=models/checkpoints/libero_long/perception_pixels$V
@@ -61,9 +62,15 @@ case $STAGE in
     wait ;;
   layouts|heldout)
     cam="--suite libero_long --image-size 128 --wrist --no-progress"
-    if [ "$STAGE" = layouts ]; then n=50; off=4000; else n=3; off=7000; fi
-    python -m suites.collect $cam --seed-offset $off --demos $n --tasks $T1 --out $D"_"$STAGE"_a.hdf5" &
-    python -m suites.collect $cam --seed-offset $off --demos $n --tasks $T2 --out $D"_"$STAGE"_b.hdf5" &
+    if [ "$STAGE" = heldout ]; then
+      python -m suites.collect $cam --seed-offset 7000 --demos 3 --tasks $T1 --out $D"_heldout_a.hdf5" &
+      python -m suites.collect $cam --seed-offset 7000 --demos 3 --tasks $T2 --out $D"_heldout_b.hdf5" &
+    else   # three files: T1's first three tasks take as long as T2's five, its last two run beside them
+      python -m suites.collect $cam --seed-offset 4000 --demos 50 --tasks ${T1%,stack_three_cubes*} --out $D"_layouts_a.hdf5" &
+      python -m suites.collect $cam --seed-offset 4000 --demos 50 --tasks $T2 --out $D"_layouts_b.hdf5" &
+      python -m suites.collect $cam --seed-offset 4000 --demos 50 --tasks stack_three_cubes,open_drawer_and_put_cube_in \
+        --out $D"_layouts_c.hdf5" &
+    fi
     wait ;;
   train)
     python -m models.train --suite libero_long --data "$DATA" --obs image,wrist_image,proprio --image-encoder conv \
