@@ -10,7 +10,8 @@ demonstrations are those neither stage trained on (the other stage's held-out on
 either, a demonstration outside a stage's data files counting as held out), so two stages trained on different
 collections are compared on the same demonstrations: run it once for each with the other as OTHER_STAGE. With
 --demos, the held-out demonstrations are those files' (`STAGE=heldout scripts/pixels.sh`; refused if the stage
-trained on any of them). --median W reads every position as the median of the last W frames read (a causal filter:
+trained on any of them). Rows split the objects the task's goal names from its distractors, and a goal object's
+frames before it is first moved (within 2 cm of where it started) from those after. --median W reads every position as the median of the last W frames read (a causal filter:
 with --every 4, the last W calls of a 4-step-chunk policy), to tell an error that averages out over calls from one
 that stays for the episode.
 """
@@ -89,6 +90,7 @@ def causal_median(pos: np.ndarray, w: int) -> np.ndarray:
 
 
 SPEC = {t.instruction: t for t in TASKS}
+STILL_M = 0.02      # an object within 2 cm of where it started has not been moved yet
 
 
 def in_goal(instruction: str, slots: int) -> np.ndarray:
@@ -100,7 +102,7 @@ def in_goal(instruction: str, slots: int) -> np.ndarray:
 
 table = {}
 for split, sel in (("held-out", val[:n]), ("training", train)):
-    err, kind, phase = [], [], []
+    err, kind, phase, still = [], [], [], []
     for i in sel:
         d = demos[i]
         idx = np.arange(0, len(d["actions"]), a.every)
@@ -117,7 +119,8 @@ for split, sel in (("held-out", val[:n]), ("training", train)):
         goal = np.broadcast_to(in_goal(d["instruction"], occ.shape[1]), occ.shape)
         kind.append(np.where(goal, 1, -1)[occ] * true[..., 0][occ].astype(int))     # sign: in the goal or not
         phase.append(np.broadcast_to((4 * np.arange(len(idx)) // len(idx))[:, None], occ.shape)[occ])
-    table[split] = tuple(np.concatenate(x) if x else np.array([], int) for x in (err, kind, phase))
+        still.append((np.linalg.norm(true[..., 1:4] - true[:1, :, 1:4], axis=-1) < STILL_M)[occ])
+    table[split] = tuple(np.concatenate(x) if x else np.array([], int) for x in (err, kind, phase, still))
 held = f"{min(n, len(val))} held-out" + (f" (held out of `{a.heldout_of}` too)" if a.heldout_of else "") + \
     (f" (of {a.demos})" if a.demos else "")
 filt = f", each position the median of the last {a.median} read" if a.median > 1 else ""
@@ -130,14 +133,21 @@ def cell(e):
 
 
 lines.append(f"| all objects | {cell(table['held-out'][0])} | {cell(table['training'][0])} |")
-lines.append("| objects the goal names | " + " | ".join(cell(e[kk > 0]) for e, kk, _ in table.values()) + " |")
-lines.append("| distractors | " + " | ".join(cell(e[kk < 0]) for e, kk, _ in table.values()) + " |")
+lines.append("| objects the goal names | " + " | ".join(cell(e[kk > 0]) for e, kk, _, _ in table.values()) + " |")
+lines.append("| distractors | " + " | ".join(cell(e[kk < 0]) for e, kk, _, _ in table.values()) + " |")
+lines.append("| objects the goal names, before they are moved | " +
+             " | ".join(cell(e[(kk > 0) & st]) for e, kk, _, st in table.values()) + " |")
+lines.append("| objects the goal names, once moved | " +
+             " | ".join(cell(e[(kk > 0) & ~st]) for e, kk, _, st in table.values()) + " |")
 for k in sorted(set(np.abs(table["held-out"][1])) | set(np.abs(table["training"][1]))):
-    lines.append(f"| {KINDS[k]} | " + " | ".join(cell(e[np.abs(kk) == k]) for e, kk, _ in table.values()) + " |")
+    lines.append(f"| {KINDS[k]} | " + " | ".join(cell(e[np.abs(kk) == k]) for e, kk, _, _ in table.values()) + " |")
 for k in sorted(set(np.abs(table["held-out"][1])) | set(np.abs(table["training"][1]))):
-    lines.append(f"| {KINDS[k]}, where the goal names it | " + " | ".join(cell(e[kk == k]) for e, kk, _ in table.values()) + " |")
+    lines.append(f"| {KINDS[k]}, where the goal names it | " + " | ".join(cell(e[kk == k]) for e, kk, _, _ in table.values()) + " |")
+for k in sorted(set(table["held-out"][1][table["held-out"][1] > 0])):
+    lines.append(f"| {KINDS[k]}, where the goal names it, before it is moved | " +
+                 " | ".join(cell(e[(kk == k) & st]) for e, kk, _, st in table.values()) + " |")
 for q in range(4):
-    lines.append(f"| quarter {q + 1} of the episode | " + " | ".join(cell(e[p == q]) for e, _, p in table.values()) + " |")
+    lines.append(f"| quarter {q + 1} of the episode | " + " | ".join(cell(e[p == q]) for e, _, p, _ in table.values()) + " |")
 print("\n".join(lines))
 if a.out:
     open(a.out, "w").write("\n".join(lines) + "\n")
