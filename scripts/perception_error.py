@@ -11,9 +11,9 @@ either, a demonstration outside a stage's data files counting as held out), so t
 collections are compared on the same demonstrations: run it once for each with the other as OTHER_STAGE. With
 --demos, the held-out demonstrations are those files' (`STAGE=heldout scripts/pixels.sh`; refused if the stage
 trained on any of them). Rows split the objects the task's goal names from its distractors, and a goal object's
-frames before it is first moved (within 2 cm of where it started) from those after. --median W reads every position as the median of the last W frames read (a causal filter:
-with --every 4, the last W calls of a 4-step-chunk policy), to tell an error that averages out over calls from one
-that stays for the episode.
+frames before it is first moved (within 2 cm of where it started) from those after. --median W reads every position
+as the median of the last W frames read (a causal filter: with --every 4, the last W calls of a 4-step-chunk
+policy), to tell an error that averages out over calls from one that stays for the episode.
 """
 import argparse
 import json
