@@ -314,13 +314,14 @@ def main(argv=None) -> None:
            "film": a.film,
            "instructions": instructions, "kinds": kinds, "has_joint": joints}
     model = ObjectPerception(cfg)
-    mean, std = object_stats(data["objects"][~is_val])
-    tr_pro = torch.from_numpy(data["proprio"][~is_val])
-    with torch.no_grad():
-        model.pose_mean.copy_(mean[POSE]), model.pose_std.copy_(std[POSE])
-        model.proprio_mean.copy_(tr_pro.mean(0)), model.proprio_std.copy_(tr_pro.std(0).clamp_min(1e-3))
-    if a.init:
+    if a.init:      # its normalisation too: the head's outputs are in that stage's units
         init_from(model, a.init)
+    else:
+        mean, std = object_stats(data["objects"][~is_val])
+        tr_pro = torch.from_numpy(data["proprio"][~is_val])
+        with torch.no_grad():
+            model.pose_mean.copy_(mean[POSE]), model.pose_std.copy_(std[POSE])
+            model.proprio_mean.copy_(tr_pro.mean(0)), model.proprio_std.copy_(tr_pro.std(0).clamp_min(1e-3))
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, a.lr, total_steps=a.steps, pct_start=0.05)
     state_file = Path(a.state or Path("runs/train") / f"perception_{Path(a.out).name}.pt")

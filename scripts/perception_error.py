@@ -53,14 +53,15 @@ def demos_of(stage_folder):
 
 
 rec = json.load(open(f"{folder}/perception.json"))["record"]
-absent = [p for p in rec["data"].split(",") if not os.path.isfile(p)]
-if absent and not a.demos:
+data_files = set(rec["data"].split(","))
+absent = sorted(p for p in data_files if not os.path.isfile(p))
+if absent and (not a.demos or a.heldout_of):
     sys.exit(f"{folder} trained on {absent}, not on this machine; valid: collect them again (scripts/pixels.sh) or "
-             "give --demos (held-out files only; the training column is then left out)")
+             "give --demos without --heldout-of (held-out files only; the training column is then left out)")
 if absent:      # --demos alone: the held-out files, no training column
     demos, trained, val, own, n_train = [], set(), np.array([], int), np.array([], int), 0
 else:
-    demos, trained, rec = demos_of(folder)
+    demos, trained, _ = demos_of(folder)
     val = np.array(rec["val_demos"])
     own = np.setdiff1d(np.arange(len(demos)), val)     # the demonstrations this stage trained on
     n_train = n
@@ -75,10 +76,9 @@ if a.heldout_of:
     val = np.arange(len(demos) - len(both_held), len(demos))
 if a.demos:
     extra = load_demos(a.demos, obs_keys=["proprio", "objects"])
-    seen = {d["file"] for d in demos} | set(rec["data"].split(","))
-    if seen & {d["file"] for d in extra}:
-        sys.exit(f"--demos {a.demos}: {folder} trained on {sorted(seen & {d['file'] for d in extra})}; valid: files "
-                 "outside its record's data")
+    overlap = sorted(data_files & {d["file"] for d in extra})
+    if overlap:
+        sys.exit(f"--demos {a.demos}: {folder} trained on {overlap}; valid: files outside its record's data")
     demos = demos + extra
     val = np.arange(len(demos) - len(extra), len(demos))
 train = np.random.default_rng(0).choice(own, n_train, replace=False)
@@ -139,9 +139,10 @@ lines.append("| objects the goal names, before they are moved | " +
              " | ".join(cell(e[(kk > 0) & st]) for e, kk, _, st in table.values()) + " |")
 lines.append("| objects the goal names, once moved | " +
              " | ".join(cell(e[(kk > 0) & ~st]) for e, kk, _, st in table.values()) + " |")
-for k in sorted(set(np.abs(table["held-out"][1])) | set(np.abs(table["training"][1]))):
+kinds_seen = sorted(set(np.abs(table["held-out"][1])) | set(np.abs(table["training"][1])))
+for k in kinds_seen:
     lines.append(f"| {KINDS[k]} | " + " | ".join(cell(e[np.abs(kk) == k]) for e, kk, _, _ in table.values()) + " |")
-for k in sorted(set(np.abs(table["held-out"][1])) | set(np.abs(table["training"][1]))):
+for k in kinds_seen:
     lines.append(f"| {KINDS[k]}, where the goal names it | " + " | ".join(cell(e[kk == k]) for e, kk, _, _ in table.values()) + " |")
 for k in sorted(set(table["held-out"][1][table["held-out"][1] > 0])):
     lines.append(f"| {KINDS[k]}, where the goal names it, before it is moved | " +

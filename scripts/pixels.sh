@@ -48,12 +48,12 @@ if [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.h
 elif [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
 P=models/checkpoints/libero_long/perception_pixels$V
 M=$(basename "$OUT")
+cam="--suite libero_long --image-size 128 --wrist --no-progress"   # the camera collections
 case $STAGE in
   collect|more)
     # more: the same recipe on fresh layouts (demo-split seeds from 2000 and 3000) into ${D}_more_*.hdf5, for the
     # perception stage, whose held-out error is over-fitting to 53 layouts per task (docs/research-log.md)
     if [ "$STAGE" = more ]; then S=_more; clean="--seed-offset 2000"; off=3000; else S=; clean=; off=1000; fi
-    cam="--suite libero_long --image-size 128 --wrist --no-progress"
     dart="--seed-offset $off --noise 0.3,0.3,0.3,0,0,0.1,0"
     ( python -m suites.collect $cam $clean --demos 30 --tasks $T1 --out $D$S"_a.hdf5" &&
       python -m suites.collect $cam --demos 20 --tasks $T1 $dart --out $D$S"_dart_a.hdf5" ) &
@@ -61,7 +61,6 @@ case $STAGE in
       python -m suites.collect $cam --demos 20 --tasks $T2 $dart --out $D$S"_dart_b.hdf5" ) &
     wait ;;
   layouts|heldout)
-    cam="--suite libero_long --image-size 128 --wrist --no-progress"
     if [ "$STAGE" = heldout ]; then
       python -m suites.collect $cam --seed-offset 7000 --demos 3 --tasks $T1 --out $D"_heldout_a.hdf5" &
       python -m suites.collect $cam --seed-offset 7000 --demos 3 --tasks $T2 --out $D"_heldout_b.hdf5" &
