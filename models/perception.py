@@ -58,7 +58,7 @@ class CameraKeypoints(nn.Module):
     vector), so a heatmap can be "this task's lemon" rather than "anything yellow", which the robot's base also is:
     a spatial softmax over a map with two peaks returns their mean."""
 
-    def __init__(self, size: int, k: int = 32, width: int = 32, film: int = 0):
+    def __init__(self, size: int, k: int = 32, width: int = 32, film: int = 0, slot_maps: int = 0):
         super().__init__()
         if size % 4:
             raise ValueError(f"frame size {size} is not a multiple of 4; valid: 64, 128, ...")
@@ -73,27 +73,40 @@ class CameraKeypoints(nn.Module):
         self.softmax = SpatialSoftmax(k, size // 4, size // 4)
         self.size = size
         self.film = None
+        self.slot_maps = None
+        if slot_maps:   # SlotMaps: a wider view (dilated blocks) of the same features, one heatmap per (task, slot)
+            self.slot_maps = nn.Sequential(nn.Conv2d(width, width, 3, 1, 2, dilation=2), nn.GroupNorm(4, width),
+                                           nn.GELU(), nn.Conv2d(width, width, 3, 1, 4, dilation=4),
+                                           nn.GroupNorm(4, width), nn.GELU(), nn.Conv2d(width, slot_maps, 1))
+            self.slot_softmax = SpatialSoftmax(slot_maps, size // 4, size // 4)
         if film:
             self.film = nn.Linear(film, 2 * len(FILM_AT) * width)
             nn.init.zeros_(self.film.weight), nn.init.zeros_(self.film.bias)      # starts as the plain network
 
-    def forward(self, img: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, img: torch.Tensor, cond: torch.Tensor | None = None,
+                maps: torch.Tensor | None = None) -> torch.Tensor:
+        """-> (B, 3K) features; with the slot branch and `maps` (B, S) indices of its heatmaps, also (B, S, 2) those
+        maps' keypoints (one per object slot of the sample's task)."""
         if img.shape[1:] != (self.size, self.size, 3):
             raise ValueError(f"frame is {tuple(img.shape[1:])}, the perception stage expects "
                              f"({self.size}, {self.size}, 3) uint8")
         x = img.permute(0, 3, 1, 2).float() / 127.5 - 1.0
         x = torch.cat([x, self.coords.expand(len(x), -1, -1, -1)], 1).contiguous(memory_format=torch.channels_last)
-        if self.film is None:
-            heat = self.net(x)
-        else:
-            g = self.film(cond).view(len(x), len(FILM_AT), 2, -1, 1, 1)
-            for i, m in enumerate(self.net):
-                x = m(x)
-                if i in FILM_AT:
-                    j = FILM_AT.index(i)
-                    x = x * (1 + g[:, j, 0]) + g[:, j, 1]
-            heat = x
-        return torch.cat([self.softmax(heat).flatten(1), heat.mean((2, 3))], 1)
+        g = None if self.film is None else self.film(cond).view(len(x), len(FILM_AT), 2, -1, 1, 1)
+        for i, m in enumerate(self.net[:-1]):
+            x = m(x)
+            if g is not None and i in FILM_AT:
+                j = FILM_AT.index(i)
+                x = x * (1 + g[:, j, 0]) + g[:, j, 1]
+        heat = self.net[-1](x)
+        out = torch.cat([self.softmax(heat).flatten(1), heat.mean((2, 3))], 1)
+        if self.slot_maps is None or maps is None:
+            return out
+        sheat = self.slot_maps(x)                                                  # (B, tasks * slots, h, w)
+        sheat = sheat.gather(1, maps[..., None, None].expand(-1, -1, *sheat.shape[2:]))
+        temp = self.slot_softmax.log_temp.exp()[maps][..., None]
+        p = torch.softmax(sheat.flatten(2) * temp, -1)
+        return out, p @ self.slot_softmax.grid
 
 
 class ObjectPerception(nn.Module):
@@ -104,12 +117,16 @@ class ObjectPerception(nn.Module):
         self.cfg = cfg
         slots, k = cfg["slots"], cfg["keypoints"]
         film = 64 if cfg.get("film") else 0
-        self.agent = CameraKeypoints(cfg["image_size"], k, cfg["width"], film)
+        self.slot_maps = bool(cfg.get("slot_maps"))
+        self.agent = CameraKeypoints(cfg["image_size"], k, cfg["width"], film,
+                                     slots * len(cfg["instructions"]) if self.slot_maps else 0)
         self.wrist = CameraKeypoints(cfg["wrist_size"], k, cfg["width"], film)
         self.task = nn.Embedding(len(cfg["instructions"]), 64)
         h = cfg["hidden"]
-        self.head = nn.Sequential(nn.Linear(6 * k + 64 + 9, h), nn.GELU(), nn.Linear(h, h), nn.GELU(),
-                                  nn.Linear(h, slots * len(POSE)))
+        # the slot keypoints (x, y per slot) come last in the head's input: init_from grows a plain stage's head
+        # by zero columns, so such a stage starts as the plain one
+        self.head = nn.Sequential(nn.Linear(6 * k + 64 + 9 + 2 * slots * self.slot_maps, h), nn.GELU(),
+                                  nn.Linear(h, h), nn.GELU(), nn.Linear(h, slots * len(POSE)))
         for name, n in (("pose_mean", len(POSE)), ("pose_std", len(POSE)), ("proprio_mean", 9), ("proprio_std", 9)):
             self.register_buffer(name, torch.zeros(n) if "mean" in name else torch.ones(n))
         self.register_buffer("kinds", torch.tensor(cfg["kinds"], dtype=torch.float32))          # (tasks, slots)
@@ -122,13 +139,21 @@ class ObjectPerception(nn.Module):
             raise ValueError(f"instruction {instruction!r} is not one of the perception stage's tasks; valid: "
                              f"{self.cfg['instructions']}") from None
 
-    def forward(self, image, wrist_image, proprio, task) -> torch.Tensor:
-        """-> (B, slots, 8) normalised [pos(3), quat(4), joint]."""
+    def forward(self, image, wrist_image, proprio, task, slot_xy: bool = False):
+        """-> (B, slots, 8) normalised [pos(3), quat(4), joint]; `slot_xy`: also (B, slots, 2) the agent view's slot
+        keypoints (the training target of project_agent)."""
         pr = (proprio.float() - self.proprio_mean) / self.proprio_std
         t = self.task(task)
         cond = t if self.cfg.get("film") else None
-        x = torch.cat([self.agent(image, cond), self.wrist(wrist_image, cond), t, pr], 1)
-        return self.head(x).view(len(x), self.cfg["slots"], len(POSE))
+        xy = None
+        if self.slot_maps:
+            s = self.cfg["slots"]
+            agent, xy = self.agent(image, cond, task[:, None] * s + torch.arange(s, device=task.device))
+            parts = [agent, self.wrist(wrist_image, cond), t, pr, xy.flatten(1)]
+        else:
+            parts = [self.agent(image, cond), self.wrist(wrist_image, cond), t, pr]
+        pose = self.head(torch.cat(parts, 1)).view(len(t), self.cfg["slots"], len(POSE))
+        return (pose, xy) if slot_xy else pose
 
     @torch.no_grad()
     def rows(self, image, wrist_image, proprio, task) -> torch.Tensor:
@@ -138,6 +163,23 @@ class ObjectPerception(nn.Module):
         rel = pose[..., 0:3] - proprio[:, None, EEF].float()
         out = torch.cat([kind[..., None], pose[..., 0:7], rel, pose[..., 7:8] * joint[..., None], joint[..., None]], -1)
         return out * (kind > 0)[..., None]
+
+
+def project_agent(pos: np.ndarray, camera: dict, cells: int) -> np.ndarray:
+    """World positions (..., 3) -> the agent view's image coordinates (..., 2) in SpatialSoftmax's grid units (x
+    right, y down; -1 and 1 are the first and last cells' centres), for the camera `_aim_camera` aims (the
+    render record's "agentview": pos, lookat, vertical fovy; square frames). Points behind the camera give inf."""
+    eye = np.asarray(camera["pos"], float)
+    fwd = np.asarray(camera["lookat"], float) - eye
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    q = np.asarray(pos, float) - eye
+    z = q @ fwd
+    z = np.where(z > 1e-6, z, np.nan)
+    uv = np.stack([q @ right, -(q @ up)], -1) / (z[..., None] * np.tan(np.radians(camera["fovy"]) / 2))
+    return np.nan_to_num(uv / (1 - 1 / cells), nan=np.inf).astype(np.float32)
 
 
 def save_perception(path, model: ObjectPerception, record: dict) -> None:
@@ -203,8 +245,12 @@ def init_from(model: ObjectPerception, path) -> None:
         if stage.cfg[key] != model.cfg[key]:
             raise ValueError(f"--init {path}: {key} differ ({stage.cfg[key]!r} there, {model.cfg[key]!r} here); valid: "
                              "a stage of the same tasks (the same data files' instructions in order) and sizes")
-    missing, unexpected = model.load_state_dict(stage.state_dict(), strict=False)
-    if unexpected or any(".film." not in k for k in missing):
+    state = stage.state_dict()
+    w, grown = state["head.0.weight"], model.head[0].weight
+    if model.slot_maps and not stage.slot_maps and w.shape[1] < grown.shape[1]:
+        state["head.0.weight"] = torch.cat([w, torch.zeros(w.shape[0], grown.shape[1] - w.shape[1])], 1)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(".film." not in k and ".slot_" not in k for k in missing):
         raise ValueError(f"--init {path}: not a stage of this architecture (missing {missing}, unexpected {unexpected})")
 
 
@@ -288,6 +334,10 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--hidden", type=int, default=512)
     p.add_argument("--film", action="store_true", help="condition both cameras' last conv blocks on the task (FiLM)")
+    p.add_argument("--slot-maps", action="store_true", help="one agent-view heatmap per (task, object slot), "
+                   "trained to the object's projected position (--slot-loss) and read by the head")
+    p.add_argument("--slot-loss", type=float, default=1.0, help="weight of the slot keypoints' image-plane loss")
+    p.add_argument("--lr-new", type=float, help="peak lr of the parameters --init's stage lacks (default --lr)")
     p.add_argument("--init", help="start from this stage's weights and normalisation (the same tasks, keypoints and "
                    "width); parameters it lacks (--film's, which start at zero) start as new")
     p.add_argument("--val-share", type=float, default=0.05, help="held-out demonstrations (models.train's split)")
@@ -311,8 +361,14 @@ def main(argv=None) -> None:
     joints = [data["objects"][data["task"] == t][0, :, 12].tolist() for t in range(len(instructions))]
     cfg = {"image_size": data["image"].shape[1], "wrist_size": data["wrist_image"].shape[1],
            "slots": data["objects"].shape[1], "keypoints": a.keypoints, "width": a.width, "hidden": a.hidden,
-           "film": a.film,
+           "film": a.film, "slot_maps": a.slot_maps,
            "instructions": instructions, "kinds": kinds, "has_joint": joints}
+    if a.slot_maps:   # the camera its image-plane targets are projected through (a training-only record)
+        cams = {json.dumps(r.get("render", {}).get("agentview")) for r in render_record(a.data).values()}
+        if len(cams) != 1 or "null" in cams:
+            raise ValueError(f"--slot-maps: the data files' agent cameras are {sorted(cams)}; valid: files rendered "
+                             "through one aimed agent view (suites.collect --image-size N)")
+        cfg["agent_camera"] = json.loads(cams.pop())
     model = ObjectPerception(cfg)
     if a.init:      # its normalisation too: the head's outputs are in that stage's units
         init_from(model, a.init)
@@ -322,8 +378,12 @@ def main(argv=None) -> None:
         with torch.no_grad():
             model.pose_mean.copy_(mean[POSE]), model.pose_std.copy_(std[POSE])
             model.proprio_mean.copy_(tr_pro.mean(0)), model.proprio_std.copy_(tr_pro.std(0).clamp_min(1e-3))
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, a.lr, total_steps=a.steps, pct_start=0.05)
+    inherited = set(load_perception(a.init).state_dict()) if a.init else set(model.state_dict())
+    groups = [[q for n, q in model.named_parameters() if (n in inherited) == old] for old in (True, False)]
+    lrs = [a.lr, a.lr_new or a.lr]
+    opt = torch.optim.AdamW([{"params": g, "lr": lr} for g, lr in zip(groups, lrs) if g], weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, [lr for g, lr in zip(groups, lrs) if g], total_steps=a.steps,
+                                                pct_start=0.05)
     state_file = Path(a.state or Path("runs/train") / f"perception_{Path(a.out).name}.pt")
     step, history = 0, []
     if a.resume and state_file.is_file():
@@ -336,13 +396,26 @@ def main(argv=None) -> None:
     # loss weight per number: occupied slots only, and the joint only where the object has one
     weight_all = torch.from_numpy(data["objects"][..., 0] > 0).float()[..., None].repeat(1, 1, len(POSE))
     weight_all[..., 7] *= torch.from_numpy(data["objects"][..., 12] > 0).float()
-    train_t0, running = time.time(), []
+    if a.slot_maps:   # the image-plane target: each occupied slot's projected position, where it is in the frame
+        uv_all = torch.from_numpy(project_agent(data["objects"][..., 1:4], cfg["agent_camera"], cfg["image_size"] // 4))
+        uv_w = ((data["objects"][..., 0] > 0) & np.isfinite(uv_all.numpy()).all(-1) & (uv_all.abs() <= 1).all(-1).numpy())
+        uv_w = torch.from_numpy(uv_w).float()
+        uv_all = uv_all.nan_to_num(0, posinf=0, neginf=0)
+    train_t0, running, running_slot = time.time(), [], []
     while step < a.steps:
         j = g.choice(train_idx, a.batch)
-        pred = model(*(torch.from_numpy(data[k][j]) for k in ("image", "wrist_image", "proprio", "task")))
+        pred = model(*(torch.from_numpy(data[k][j]) for k in ("image", "wrist_image", "proprio", "task")),
+                     slot_xy=a.slot_maps)
+        if a.slot_maps:
+            pred, xy = pred
         target = (target_all[j] - model.pose_mean) / model.pose_std
         w = weight_all[j]
         loss = (F.smooth_l1_loss(pred, target, reduction="none", beta=0.1) * w).sum() / w.sum().clamp_min(1)
+        if a.slot_maps:   # one cell is 1/16 of the grid at 128 px: beta a quarter cell
+            e = F.smooth_l1_loss(xy, uv_all[j], reduction="none", beta=0.03).sum(-1) * uv_w[j]
+            slot_term = e.sum() / uv_w[j].sum().clamp_min(1)
+            loss = loss + a.slot_loss * slot_term
+            running_slot.append(slot_term.item())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -355,13 +428,16 @@ def main(argv=None) -> None:
             history.append({"step": step, "train_loss": float(np.mean(running)), "val_pos_median_cm":
                             float(np.median(e)), "val_pos_p90_cm": float(np.percentile(e, 90)),
                             "wall_s": round(time.time() - train_t0, 1)})
-            running = []
+            if running_slot:
+                history[-1]["train_slot_loss"] = float(np.mean(running_slot))
+            running, running_slot = [], []
             print(json.dumps(history[-1]), flush=True)
         if a.save_every and (step % a.save_every == 0 or step == a.steps):
             state_file.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                         "step": step, "history": history}, state_file)
     record = {"data": a.data, "render": render_record(a.data), "init": a.init, "film": a.film,
+              "slot_maps": a.slot_maps, "slot_loss": a.slot_loss if a.slot_maps else None, "lr_new": a.lr_new,
               "n_demos": n_demos, "val_demos": val.tolist(), "frames_every": a.every,
               "train_frames": int(len(train_idx)), "steps": a.steps, "batch": a.batch, "lr": a.lr,
               "threads": a.threads, "load_s": round(load_s, 1), "train_wall_s": round(time.time() - train_t0, 1),

@@ -23,6 +23,9 @@
 #                  V3=1: perception_pixels_v2 trained further on the 500 demonstrations of collect and the 500 of
 #                  layouts (2,500 steps at lr 2e-4; frames loaded in 212 s, 1,068 s of training at two threads),
 #                  models/checkpoints/libero_long/perception_pixels_v3
+#                  V4=1: perception_pixels_v3 with an agent-view heatmap per (task, object slot) trained to the
+#                  object's projected position (--slot-maps), 3,000 steps on the same 1,000 demonstrations (new
+#                  parameters at lr 1e-3, inherited at 2e-4), models/checkpoints/libero_long/perception_pixels_v4
 #   STAGE=compose  the object teacher and its CEED student with that stage inside them:
 #                  models/checkpoints/libero_long/{teacher,student}_perceived (V2=1: with perception_pixels_v2, *_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
@@ -42,8 +45,10 @@ T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_c
 D=data/libero_long_cam128_wrist
 DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
 OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
-PINIT=; PLR=1e-3
-if [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=2500; PLR=2e-4
+PINIT=; PLR=1e-3; PFLAGS=
+if [ -n "${V4:-}" ]; then V=_v4; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=3000; PLR=2e-4
+  PINIT=models/checkpoints/libero_long/perception_pixels_v3; PFLAGS="--slot-maps --lr-new 1e-3"
+elif [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=2500; PLR=2e-4
   PINIT=models/checkpoints/libero_long/perception_pixels_v2
 elif [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
 P=models/checkpoints/libero_long/perception_pixels$V
@@ -76,7 +81,7 @@ case $STAGE in
       --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr ${LR:-1e-3} --threads 2 \
       --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${INIT:+--init "$INIT"} ${RESUME:+--resume} ;;
   perception)
-    python -m models.perception --data "$PDATA" --out $P ${PINIT:+--init $PINIT} \
+    python -m models.perception --data "$PDATA" --out $P ${PINIT:+--init $PINIT} $PFLAGS \
       --steps ${STEPS:-$PSTEPS} --lr $PLR --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
   compose)
     for m in teacher student; do

@@ -434,6 +434,16 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
                      "--hidden", "16", "--save-every", "0"])
     perc = load_perception(tmp_path / "perc")
     assert perc.cfg["instructions"] == [load_demos(out)[0]["instruction"]] and perc.cfg["image_size"] == 32
+    # --slot-maps from it: the agent camera its image-plane targets were projected through is the suite's aimed one
+    from suites.libero_long.env import AGENTVIEW_FOVY, AGENTVIEW_LOOKAT, AGENTVIEW_POS
+    perception_main(["--data", str(out), "--out", str(tmp_path / "slots"), "--steps", "2", "--batch", "4",
+                     "--every", "8", "--val-share", "0", "--threads", "1", "--keypoints", "4", "--width", "8",
+                     "--hidden", "16", "--save-every", "0", "--slot-maps", "--init", str(tmp_path / "perc"),
+                     "--lr-new", "1e-3"])
+    slots = load_perception(tmp_path / "slots")
+    assert slots.cfg["agent_camera"] == {"pos": list(AGENTVIEW_POS), "lookat": list(AGENTVIEW_LOOKAT),
+                                         "fovy": AGENTVIEW_FOVY}
+    assert slots.agent.slot_maps is not None and slots.slot_maps
     kinds = load_demos(out)[0]["obs"]["objects"][0, :, 0]
     rows = perc.rows(*(torch.from_numpy(demo[k][:2]) for k in ("image", "wrist_image", "proprio")),
                      torch.zeros(2, dtype=torch.long))

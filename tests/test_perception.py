@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.perception import ObjectPerception, SpatialSoftmax, init_from, load_perception, save_perception
+from models.perception import (ObjectPerception, SpatialSoftmax, init_from, load_perception, project_agent,
+                               save_perception)
 
 
 def _cfg(size=32, slots=3):
@@ -83,6 +84,55 @@ def test_init_from_a_plain_stage_adds_film_at_zero_and_refuses_other_tasks(tmp_p
     other = ObjectPerception(_cfg() | {"instructions": ["put the cube in", "stack the cubes"]})
     with pytest.raises(ValueError, match="instructions differ .* valid: a stage of the same tasks"):
         init_from(other, tmp_path / "p")
+
+
+def test_slot_maps_start_as_the_plain_stage_and_give_one_keypoint_per_slot(tmp_path):
+    """--slot-maps --init PLAIN: the head grows by zero columns, so the rows are the plain stage's until it trains;
+    the agent view gives one keypoint per slot of each sample's own task."""
+    torch.manual_seed(3)
+    plain = ObjectPerception(_cfg()).eval()
+    save_perception(tmp_path / "p", plain, {"note": "test"})
+    slotted = ObjectPerception(_cfg() | {"slot_maps": True}).eval()
+    init_from(slotted, tmp_path / "p")
+    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
+    args = (img, img, torch.randn(2, 9), torch.tensor([0, 1]))
+    assert torch.allclose(slotted.rows(*args), plain.rows(*args), atol=1e-5)
+    pose, xy = slotted(*args, slot_xy=True)
+    assert pose.shape == (2, 3, 8) and xy.shape == (2, 3, 2) and xy.abs().max() <= 1
+    with torch.no_grad():
+        slotted.agent.slot_softmax.log_temp.fill_(4.0)
+    heat = torch.zeros(2, 6, 8, 8)                   # (tasks x slots) maps: only map 4 (task 1, slot 1) has a peak
+    heat[:, 4, 0, 7] = 5.0                           # top right
+    slotted.agent.slot_maps[-1].register_forward_hook(lambda mod, inp, out: heat)
+    _, xy = slotted(*args, slot_xy=True)
+    assert torch.allclose(xy[1, 1], torch.tensor([1.0, -1.0]), atol=1e-3)
+    assert torch.allclose(xy[0], torch.zeros(3, 2), atol=1e-3)              # task 0 reads maps 0-2: flat, centre
+
+
+def test_project_agent_lands_where_mujoco_renders_the_point():
+    """project_agent against the renderer: a red ball seen through the camera _aim_camera aims (the suite's agent
+    view) is drawn where the projection puts its centre, within half a pixel, at three places."""
+    import mujoco
+    from suites.libero_long.env import AGENTVIEW_FOVY, AGENTVIEW_LOOKAT, AGENTVIEW_POS, _aim_camera
+    m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><camera name="c"/><body mocap="true"><geom '
+                                       'type="sphere" size="0.02" rgba="1 0 0 1"/></body></worldbody></mujoco>')
+    d = mujoco.MjData(m)
+    cam = {"pos": AGENTVIEW_POS, "lookat": AGENTVIEW_LOOKAT, "fovy": AGENTVIEW_FOVY}
+    _aim_camera(m, 0, AGENTVIEW_POS, AGENTVIEW_LOOKAT, AGENTVIEW_FOVY)
+    n = 96
+    r = mujoco.Renderer(m, n, n)
+    try:
+        for pos in ([-0.1, 0.0, 0.82], [0.05, 0.25, 0.85], [-0.3, -0.2, 0.9]):
+            d.mocap_pos[0] = pos
+            mujoco.mj_forward(m, d)
+            r.update_scene(d, camera="c")
+            img = r.render().astype(int)
+            ys, xs = np.nonzero(img[..., 0] > img[..., 1] + 40)
+            g = project_agent(np.array(pos), cam, n)                # grid units over n cells = pixels
+            assert np.allclose((g + 1) * (n - 1) / 2, [xs.mean(), ys.mean()], atol=0.5), pos
+    finally:
+        r.close()
+    assert np.isinf(project_agent(np.array([1.0, 0.0, 1.5]), cam, n)).all()      # behind the camera
 
 
 @pytest.mark.parametrize("film", [False, True])
