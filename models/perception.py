@@ -127,6 +127,17 @@ class ObjectPerception(nn.Module):
         # by zero columns, so such a stage starts as the plain one
         self.head = nn.Sequential(nn.Linear(6 * k + 64 + 9 + 2 * slots * self.slot_maps, h), nn.GELU(),
                                   nn.Linear(h, h), nn.GELU(), nn.Linear(h, slots * len(POSE)))
+        self.slot_head = None
+        if cfg.get("slot_head"):   # per slot: its keypoint, that keypoint read back onto the table, the head's pose
+            if not self.slot_maps or "agent_camera" not in cfg:
+                raise ValueError("slot_head needs slot_maps and agent_camera; valid: --slot-head with --slot-maps")
+            self.slot_head = nn.Sequential(nn.Linear(2 + 2 + len(POSE) + 64 + slots + 9, 256), nn.GELU(),
+                                           nn.Linear(256, 256), nn.GELU(), nn.Linear(256, len(POSE)))
+            nn.init.zeros_(self.slot_head[-1].weight), nn.init.zeros_(self.slot_head[-1].bias)   # starts as head
+            eye, basis, tan = camera_basis(cfg["agent_camera"])
+            basis[:2] *= tan                 # a keypoint (u, v) is the ray u right - v up + forward, scaled
+            self.register_buffer("cam_eye", torch.tensor(eye, dtype=torch.float32), persistent=False)
+            self.register_buffer("cam_basis", torch.tensor(basis, dtype=torch.float32), persistent=False)
         for name, n in (("pose_mean", len(POSE)), ("pose_std", len(POSE)), ("proprio_mean", 9), ("proprio_std", 9)):
             self.register_buffer(name, torch.zeros(n) if "mean" in name else torch.ones(n))
         self.register_buffer("kinds", torch.tensor(cfg["kinds"], dtype=torch.float32))          # (tasks, slots)
@@ -153,7 +164,21 @@ class ObjectPerception(nn.Module):
         else:
             parts = [self.agent(image, cond), self.wrist(wrist_image, cond), t, pr]
         pose = self.head(torch.cat(parts, 1)).view(len(t), self.cfg["slots"], len(POSE))
+        if self.slot_head is not None:
+            n, s = pose.shape[:2]
+            inp = [xy, self.on_table(xy), pose, t[:, None].expand(-1, s, -1),
+                   torch.eye(s, device=pose.device).expand(n, -1, -1), pr[:, None].expand(-1, s, -1)]
+            pose = pose + self.slot_head(torch.cat(inp, -1))
         return (pose, xy) if slot_xy else pose
+
+    def on_table(self, xy: torch.Tensor) -> torch.Tensor:
+        """Agent-view keypoints (..., 2) in grid units -> where their rays meet the plane z = TABLE_Z, (x, y) in the
+        head's normalised units (a resting object's position to about its height's parallax)."""
+        uv = xy * (1 - 1 / (self.cfg["image_size"] // 4))
+        ray = uv[..., :1] * self.cam_basis[0] - uv[..., 1:] * self.cam_basis[1] + self.cam_basis[2]
+        lam = (TABLE_Z - self.cam_eye[2]) / ray[..., 2:].clamp_max(-1e-3)          # rays point down to the table
+        p = self.cam_eye[:2] + lam * ray[..., :2]
+        return (p - self.pose_mean[:2]) / self.pose_std[:2]
 
     @torch.no_grad()
     def rows(self, image, wrist_image, proprio, task) -> torch.Tensor:
@@ -165,21 +190,31 @@ class ObjectPerception(nn.Module):
         return out * (kind > 0)[..., None]
 
 
-def project_agent(pos: np.ndarray, camera: dict, cells: int) -> np.ndarray:
-    """World positions (..., 3) -> the agent view's image coordinates (..., 2) in SpatialSoftmax's grid units (x
-    right, y down; -1 and 1 are the first and last cells' centres), for the camera `_aim_camera` aims (the
-    render record's "agentview": pos, lookat, vertical fovy; square frames). Points behind the camera give inf."""
+def camera_basis(camera: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The camera `_aim_camera` aims (a render record's "agentview": pos, lookat, vertical fovy): its eye (3,), its
+    right, up and forward unit vectors (3, 3) and tan(fovy / 2)."""
     eye = np.asarray(camera["pos"], float)
     fwd = np.asarray(camera["lookat"], float) - eye
     fwd /= np.linalg.norm(fwd)
     right = np.cross(fwd, [0, 0, 1.0])
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
+    return eye, np.stack([right, up, fwd]), float(np.tan(np.radians(camera["fovy"]) / 2))
+
+
+def project_agent(pos: np.ndarray, camera: dict, cells: int) -> np.ndarray:
+    """World positions (..., 3) -> the agent view's image coordinates (..., 2) in SpatialSoftmax's grid units (x
+    right, y down; -1 and 1 are the first and last cells' centres) for `camera` (camera_basis; square frames).
+    Points behind the camera give inf."""
+    eye, (right, up, fwd), tan = camera_basis(camera)
     q = np.asarray(pos, float) - eye
     z = q @ fwd
     z = np.where(z > 1e-6, z, np.nan)
-    uv = np.stack([q @ right, -(q @ up)], -1) / (z[..., None] * np.tan(np.radians(camera["fovy"]) / 2))
+    uv = np.stack([q @ right, -(q @ up)], -1) / (tan * z[..., None])
     return np.nan_to_num(uv / (1 - 1 / cells), nan=np.inf).astype(np.float32)
+
+
+TABLE_Z = 0.83     # m: about where the tasks' objects rest; slot keypoints are read back onto this plane
 
 
 def save_perception(path, model: ObjectPerception, record: dict) -> None:
@@ -250,7 +285,7 @@ def init_from(model: ObjectPerception, path) -> None:
     if model.slot_maps and not stage.slot_maps and w.shape[1] < grown.shape[1]:
         state["head.0.weight"] = torch.cat([w, torch.zeros(w.shape[0], grown.shape[1] - w.shape[1])], 1)
     missing, unexpected = model.load_state_dict(state, strict=False)
-    if unexpected or any(".film." not in k and ".slot_" not in k for k in missing):
+    if unexpected or any(".film." not in k and ".slot_" not in k and not k.startswith("slot_head.") for k in missing):
         raise ValueError(f"--init {path}: not a stage of this architecture (missing {missing}, unexpected {unexpected})")
 
 
@@ -336,6 +371,8 @@ def main(argv=None) -> None:
     p.add_argument("--film", action="store_true", help="condition both cameras' last conv blocks on the task (FiLM)")
     p.add_argument("--slot-maps", action="store_true", help="one agent-view heatmap per (task, object slot), "
                    "trained to the object's projected position (--slot-loss) and read by the head")
+    p.add_argument("--slot-head", action="store_true", help="with --slot-maps: a per-slot correction of the head's "
+                   "pose from that slot's keypoint and its ray's meeting with the table (starts at zero)")
     p.add_argument("--slot-loss", type=float, default=1.0, help="weight of the slot keypoints' image-plane loss")
     p.add_argument("--lr-new", type=float, help="peak lr of the parameters --init's stage lacks (default --lr)")
     p.add_argument("--init", help="start from this stage's weights and normalisation (the same tasks, keypoints and "
@@ -361,9 +398,9 @@ def main(argv=None) -> None:
     joints = [data["objects"][data["task"] == t][0, :, 12].tolist() for t in range(len(instructions))]
     cfg = {"image_size": data["image"].shape[1], "wrist_size": data["wrist_image"].shape[1],
            "slots": data["objects"].shape[1], "keypoints": a.keypoints, "width": a.width, "hidden": a.hidden,
-           "film": a.film, "slot_maps": a.slot_maps,
+           "film": a.film, "slot_maps": a.slot_maps, "slot_head": a.slot_head,
            "instructions": instructions, "kinds": kinds, "has_joint": joints}
-    if a.slot_maps:   # the camera its image-plane targets are projected through (a training-only record)
+    if a.slot_maps:   # the camera its image-plane targets are projected through (and --slot-head reads back)
         cams = {json.dumps(r.get("render", {}).get("agentview")) for r in render_record(a.data).values()}
         if len(cams) != 1 or "null" in cams:
             raise ValueError(f"--slot-maps: the data files' agent cameras are {sorted(cams)}; valid: files rendered "
@@ -437,7 +474,8 @@ def main(argv=None) -> None:
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                         "step": step, "history": history}, state_file)
     record = {"data": a.data, "render": render_record(a.data), "init": a.init, "film": a.film,
-              "slot_maps": a.slot_maps, "slot_loss": a.slot_loss if a.slot_maps else None, "lr_new": a.lr_new,
+              "slot_maps": a.slot_maps, "slot_head": a.slot_head, "slot_loss": a.slot_loss if a.slot_maps else None,
+              "lr_new": a.lr_new,
               "n_demos": n_demos, "val_demos": val.tolist(), "frames_every": a.every,
               "train_frames": int(len(train_idx)), "steps": a.steps, "batch": a.batch, "lr": a.lr,
               "threads": a.threads, "load_s": round(load_s, 1), "train_wall_s": round(time.time() - train_t0, 1),

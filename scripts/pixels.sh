@@ -26,6 +26,8 @@
 #                  V4=1: perception_pixels_v3 with an agent-view heatmap per (task, object slot) trained to the
 #                  object's projected position (--slot-maps), 3,000 steps on the same 1,000 demonstrations (new
 #                  parameters at lr 1e-3, inherited at 2e-4), models/checkpoints/libero_long/perception_pixels_v4
+#                  V5=1: perception_pixels_v4 with a per-slot correction of its head's pose from the slot's keypoint
+#                  and that keypoint's ray read back onto the table (--slot-head, starting at zero), 1,500 steps
 #   STAGE=compose  the object teacher and its CEED student with that stage inside them:
 #                  models/checkpoints/libero_long/{teacher,student}_perceived (V2=1: with perception_pixels_v2, *_v2)
 #   STAGE=finetune the composed policy trained further on the rows the stage perceives (stage frozen):
@@ -46,7 +48,9 @@ D=data/libero_long_cam128_wrist
 DATA=$D"_a.hdf5,"$D"_b.hdf5,"$D"_dart_a.hdf5,"$D"_dart_b.hdf5"
 OUT=${OUT:-models/checkpoints/libero_long/teacher_pixels}
 PINIT=; PLR=1e-3; PFLAGS=
-if [ -n "${V4:-}" ]; then V=_v4; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=3000; PLR=2e-4
+if [ -n "${V5:-}" ]; then V=_v5; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=1500; PLR=2e-4
+  PINIT=models/checkpoints/libero_long/perception_pixels_v4; PFLAGS="--slot-maps --slot-head --lr-new 1e-3"
+elif [ -n "${V4:-}" ]; then V=_v4; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=3000; PLR=2e-4
   PINIT=models/checkpoints/libero_long/perception_pixels_v3; PFLAGS="--slot-maps --lr-new 1e-3"
 elif [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b.hdf5,"$D"_layouts_c.hdf5"; PSTEPS=2500; PLR=2e-4
   PINIT=models/checkpoints/libero_long/perception_pixels_v2

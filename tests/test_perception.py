@@ -109,6 +109,33 @@ def test_slot_maps_start_as_the_plain_stage_and_give_one_keypoint_per_slot(tmp_p
     assert torch.allclose(xy[0], torch.zeros(3, 2), atol=1e-3)              # task 0 reads maps 0-2: flat, centre
 
 
+def test_slot_head_starts_at_zero_and_reads_a_keypoint_back_onto_the_table(tmp_path):
+    """--slot-head --init SLOTTED: the rows are the slotted stage's until it trains; on_table inverts project_agent
+    for a point on the table plane."""
+    from models.perception import TABLE_Z
+    torch.manual_seed(4)
+    cam = {"pos": [0.42, 0.0, 1.4], "lookat": [-0.1, 0.0, 0.82], "fovy": 60.0}
+    slotted = ObjectPerception(_cfg() | {"slot_maps": True, "agent_camera": cam}).eval()
+    with torch.no_grad():
+        slotted.pose_mean[:2] = torch.tensor([-0.05, 0.02])
+        slotted.pose_std[:2] = 0.2
+    save_perception(tmp_path / "s", slotted, {"note": "test"})
+    headed = ObjectPerception(slotted.cfg | {"slot_head": True}).eval()
+    init_from(headed, tmp_path / "s")
+    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
+    args = (img, img, torch.randn(2, 9), torch.tensor([0, 1]))
+    assert torch.equal(headed.rows(*args), slotted.rows(*args))
+    with torch.no_grad():
+        headed.slot_head[-1].bias.fill_(0.1)
+    assert not torch.allclose(headed.rows(*args), slotted.rows(*args))
+    world = np.array([[-0.2, 0.3, TABLE_Z], [0.1, -0.25, TABLE_Z]])
+    xy = torch.from_numpy(project_agent(world, cam, 8))
+    back = headed.on_table(xy) * headed.pose_std[:2] + headed.pose_mean[:2]
+    assert torch.allclose(back, torch.from_numpy(world[:, :2]).float(), atol=1e-4)
+    with pytest.raises(ValueError, match="slot_head needs slot_maps"):
+        ObjectPerception(_cfg() | {"slot_head": True})
+
+
 def test_project_agent_lands_where_mujoco_renders_the_point():
     """project_agent against the renderer: a red ball seen through the camera _aim_camera aims (the suite's agent
     view) is drawn where the projection puts its centre, within half a pixel, at three places."""
