@@ -84,7 +84,7 @@ class CameraKeypoints(nn.Module):
             nn.init.zeros_(self.film.weight), nn.init.zeros_(self.film.bias)      # starts as the plain network
 
     def forward(self, img: torch.Tensor, cond: torch.Tensor | None = None,
-                maps: torch.Tensor | None = None) -> torch.Tensor:
+                maps: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """-> (B, 3K) features; with the slot branch and `maps` (B, S) indices of its heatmaps, also (B, S, 2) those
         maps' keypoints (one per object slot of the sample's task)."""
         if img.shape[1:] != (self.size, self.size, 3):
@@ -190,7 +190,7 @@ class ObjectPerception(nn.Module):
         return out * (kind > 0)[..., None]
 
 
-def camera_basis(camera: dict) -> tuple[np.ndarray, np.ndarray]:
+def camera_basis(camera: dict) -> tuple[np.ndarray, np.ndarray, float]:
     """The camera `_aim_camera` aims (a render record's "agentview": pos, lookat, vertical fovy): its eye (3,), its
     right, up and forward unit vectors (3, 3) and tan(fovy / 2)."""
     eye = np.asarray(camera["pos"], float)
@@ -272,9 +272,9 @@ def compose(teacher, perception, out) -> Path:
     return save_checkpoint(out, composed.eval(), atok, itok, record)
 
 
-def init_from(model: ObjectPerception, path) -> None:
-    """`model`'s weights and normalisation from the stage at `path`; only parameters that stage lacks (FiLM's) keep
-    their initial values, so an added FiLM starts as that stage."""
+def init_from(model: ObjectPerception, path) -> list[str]:
+    """`model`'s weights and normalisation from the stage at `path`; only parameters that stage lacks (FiLM's, the
+    slot branch's) keep their initial values, so an added FiLM starts as that stage. -> the names of those."""
     stage = load_perception(path)
     for key in ("instructions", "keypoints", "width", "hidden", "slots", "image_size", "wrist_size"):
         if stage.cfg[key] != model.cfg[key]:
@@ -287,6 +287,7 @@ def init_from(model: ObjectPerception, path) -> None:
     missing, unexpected = model.load_state_dict(state, strict=False)
     if unexpected or any(".film." not in k and ".slot_" not in k and not k.startswith("slot_head.") for k in missing):
         raise ValueError(f"--init {path}: not a stage of this architecture (missing {missing}, unexpected {unexpected})")
+    return missing
 
 
 def load_frames(path, every: int):
@@ -407,16 +408,16 @@ def main(argv=None) -> None:
                              "through one aimed agent view (suites.collect --image-size N)")
         cfg["agent_camera"] = json.loads(cams.pop())
     model = ObjectPerception(cfg)
+    new = []        # parameters the --init stage lacks (their own lr, --lr-new)
     if a.init:      # its normalisation too: the head's outputs are in that stage's units
-        init_from(model, a.init)
+        new = init_from(model, a.init)
     else:
         mean, std = object_stats(data["objects"][~is_val])
         tr_pro = torch.from_numpy(data["proprio"][~is_val])
         with torch.no_grad():
             model.pose_mean.copy_(mean[POSE]), model.pose_std.copy_(std[POSE])
             model.proprio_mean.copy_(tr_pro.mean(0)), model.proprio_std.copy_(tr_pro.std(0).clamp_min(1e-3))
-    inherited = set(load_perception(a.init).state_dict()) if a.init else set(model.state_dict())
-    groups = [[q for n, q in model.named_parameters() if (n in inherited) == old] for old in (True, False)]
+    groups = [[q for n, q in model.named_parameters() if (n in new) == fresh] for fresh in (False, True)]
     lrs = [a.lr, a.lr_new or a.lr]
     opt = torch.optim.AdamW([{"params": g, "lr": lr} for g, lr in zip(groups, lrs) if g], weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, [lr for g, lr in zip(groups, lrs) if g], total_steps=a.steps,
@@ -435,9 +436,8 @@ def main(argv=None) -> None:
     weight_all[..., 7] *= torch.from_numpy(data["objects"][..., 12] > 0).float()
     if a.slot_maps:   # the image-plane target: each occupied slot's projected position, where it is in the frame
         uv_all = torch.from_numpy(project_agent(data["objects"][..., 1:4], cfg["agent_camera"], cfg["image_size"] // 4))
-        uv_w = ((data["objects"][..., 0] > 0) & np.isfinite(uv_all.numpy()).all(-1) & (uv_all.abs() <= 1).all(-1).numpy())
-        uv_w = torch.from_numpy(uv_w).float()
-        uv_all = uv_all.nan_to_num(0, posinf=0, neginf=0)
+        uv_w = (torch.from_numpy(data["objects"][..., 0] > 0) & (uv_all.abs() <= 1).all(-1)).float()   # inf fails
+        uv_all = uv_all.nan_to_num(0, posinf=0, neginf=0)      # points behind the camera: weight 0, no inf * 0
     train_t0, running, running_slot = time.time(), [], []
     while step < a.steps:
         j = g.choice(train_idx, a.batch)
