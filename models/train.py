@@ -170,6 +170,10 @@ def main(argv=None):
     ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
                                    "normalisation (e.g. to continue on more demonstrations); the model config must match, "
                                    "or the checkpoint has no cameras and this run adds them (--obs with image)")
+    ap.add_argument("--keep", type=number_in(0, lo_open=True),
+                    help="weight of a KL term that keeps the policy's action-token distribution near the --init "
+                         "checkpoint's (frozen) at every teacher-forced position: training on a few demonstrations "
+                         "then adds what it learns (e.g. new image tokens) without losing what --init learnt from others")
     ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0 = torch default)")
@@ -229,6 +233,10 @@ def main(argv=None):
         with refusing("--perceive: "):
             stage = load_perception(a.perceive)
         d["perceive"] = str(a.perceive)
+    if a.keep is not None:
+        if not a.init:
+            raise Refused("--keep keeps the policy near the --init checkpoint, and this run has none", "--init CKPT")
+        d["keep"] = a.keep
     if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
     if a.threads:
@@ -275,6 +283,10 @@ def main(argv=None):
     if a.init:
         action_tok, init_record = warm_start(model, a.init, a.suite)
     tokens = action_tokens(action_tok, data["actions"])
+    ref = None
+    if d.get("keep"):       # the --init policy as it was, frozen: the KL term's reference
+        from .checkpoint import load_checkpoint
+        ref = load_checkpoint(a.init, suite=a.suite)[0].to(device).eval().requires_grad_(False)
     probe = None
     if aux:                 # made after the model, so the model's initial weights do not depend on it
         from .aux_objects import ObjectProbe
@@ -303,7 +315,8 @@ def main(argv=None):
         print(f"resumed from {state_path} at step {start}")
 
     def record(partial: bool) -> dict:
-        return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)",
+        return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)"
+                + (f" + {d['keep']:g} x KL(--init || policy)" if d.get("keep") else ""),
                 "data": str(data_path),
                 "n_demos": n_demos, "val_share": a.val_share, "val_demos": val_demos.tolist(), "seed": a.seed,
                 "git_rev": git_rev(),
@@ -339,6 +352,9 @@ def main(argv=None):
         bc_loss = loss
         if probe is not None:
             loss = loss + aux * aux_loss
+        if ref is not None:
+            keep_kl = keep_divergence(ref, pre, tb, logits)
+            loss = loss + d["keep"] * keep_kl
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.unscale_(opt)
@@ -351,6 +367,7 @@ def main(argv=None):
             ev = evaluate(model, data, tokens, val_idx) if len(val_idx) else {}
             history.append({"step": step + 1, "train_loss": bc_loss.item(),
                             **({"aux_objects_loss": aux_loss.item()} if probe is not None else {}),
+                            **({"keep_kl": keep_kl.item()} if ref is not None else {}),
                             **{f"val_{k}": v for k, v in ev.items()}, "wall_s": round(time.time() - t0, 1)})
             tqdm.write(json.dumps(history[-1]))
         if a.save_every and (step + 1) % a.save_every == 0 and step + 1 < d["steps"]:
@@ -361,6 +378,15 @@ def main(argv=None):
     save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
     print(f"saved {out} after {rec['train_wall_s']} s")
     return 0
+
+
+def keep_divergence(ref, prefix: dict, tokens: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """Mean over positions of KL(ref || policy) of the action-token distributions, both teacher-forced on the
+    demonstration's tokens (--keep)."""
+    with torch.no_grad():
+        ref_logp = F.log_softmax(ref.forward_train(prefix, tokens).float(), -1)
+    logp = F.log_softmax(logits.float(), -1)
+    return (ref_logp.exp() * (ref_logp - logp)).sum(-1).mean()
 
 
 def warm_start(model, path, suite: str):

@@ -174,3 +174,26 @@ def test_prev_action_config_trains_and_dropout_is_range_checked(demo_files, tmp_
     assert cfg["model"]["prev_action"] and cfg["record"]["hyper"]["prev_action_dropout"] == 0.5
     assert train.main([*common, "--out", str(tmp_path / "n"), "--prev-action-dropout", "1"]) == 2
     assert "--prev-action-dropout 1 is out of range — valid: a number >= 0 and < 1" in capsys.readouterr().err
+
+
+def test_keep_holds_the_policy_near_its_init_and_needs_one(demo_files, tmp_path, capsys):
+    import torch
+    common = ["--suite", "metaworld", "--data", demo_files, *TINY, "--save-every", "0"]
+    train.main([*common, "--out", str(tmp_path / "a")])
+    assert train.main([*common, "--out", str(tmp_path / "k0"), "--keep", "1"]) == 2
+    assert "--keep keeps the policy near the --init checkpoint" in capsys.readouterr().err
+    assert train.main([*common, "--out", str(tmp_path / "k0"), "--init", str(tmp_path / "a"), "--keep", "0"]) == 2
+    train.main([*common, "--out", str(tmp_path / "k"), "--init", str(tmp_path / "a"), "--keep", "2"])
+    rec = json.loads((tmp_path / "k" / "config.json").read_text())["record"]
+    assert rec["hyper"]["keep"] == 2 and "2 x KL(--init || policy)" in rec["objective"]
+    assert all(h["keep_kl"] >= 0 for h in rec["history"])
+    # the divergence itself: zero against the policy's own logits, positive once they move
+    from models.checkpoint import load_checkpoint
+    from models.synthetic import random_prefix
+    ref = load_checkpoint(tmp_path / "a", suite="metaworld")[0].eval()
+    pre = random_prefix(ref.cfg, 3)
+    tok = torch.randint(0, ref.cfg.vocab_size, (3, ref.tokens_per_chunk))
+    with torch.no_grad():
+        own = ref.forward_train(pre, tok)
+    assert train.keep_divergence(ref, pre, tok, own).abs() < 1e-5
+    assert train.keep_divergence(ref, pre, tok, own + torch.randn_like(own)) > 1e-3
