@@ -3,7 +3,8 @@
 # the instruction, then every decoder and the visual-token methods on its image tokens. Every step resumes if
 # interrupted (collection, training, runs).
 #   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean and 20 DART per task, two processes on
-#                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (the first collection held
+#                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (22 min on 2026-12-20 on a
+#                  machine of the same name; the first collection held
 #                  556: 20 + 20 + 16 more clean ones of three tasks, made before the count was lowered to 30)
 #   STAGE=more     the same collection on fresh layouts (seeds from 2000 / 3000), files ${D}_more_*.hdf5
 #   STAGE=layouts  50 clean demonstrations per task on layouts no earlier stage saw (seeds from 4000), three
@@ -36,6 +37,9 @@
 #                  their encoders starting at zero), trained on the rows its frozen stage perceives, no random shifts
 #                  (the stage reads the same frames and was trained unshifted): teacher_perceived${V}_img, so that
 #                  FastV and token reuse prune pixels on a policy that succeeds (2,000 steps: 59 min alone)
+#                  V5=1: 1,000 steps with --keep 4 (a KL term to teacher_perceived_v5 as it was, so the 500 camera
+#                  demonstrations add the image tokens without undoing what the object teacher learnt from its
+#                  1,000: v2_img and finetune, trained without it, lost 18 and 24 points)
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
@@ -56,6 +60,7 @@ elif [ -n "${V3:-}" ]; then V=_v3; PDATA=$DATA,$D"_layouts_a.hdf5,"$D"_layouts_b
   PINIT=models/checkpoints/libero_long/perception_pixels_v2
 elif [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTEPS=8000; else V=; PDATA=$DATA; PSTEPS=6000; fi
 P=models/checkpoints/libero_long/perception_pixels$V
+ISTEPS=2000; IFLAGS=; if [ -n "${V5:-}" ]; then ISTEPS=1000; IFLAGS="--keep 4"; fi   # STAGE=images
 M=$(basename "$OUT")
 cam="--suite libero_long --image-size 128 --wrist --no-progress"   # the camera collections
 case $STAGE in
@@ -100,7 +105,7 @@ case $STAGE in
   images)
     python -m models.train --suite libero_long --data "$DATA" --obs objects,proprio,image,wrist_image \
       --image-encoder conv --patch 16 --perceive $P --init models/checkpoints/libero_long/teacher_perceived$V \
-      --steps ${STEPS:-2000} --batch 64 --lr ${LR:-1e-4} --threads 2 --val-share 0.05 --eval-every 500 \
+      --steps ${STEPS:-$ISTEPS} --batch 64 --lr ${LR:-1e-4} --threads 2 --val-share 0.05 --eval-every 500 $IFLAGS \
       --save-every 250 --out models/checkpoints/libero_long/teacher_perceived${V}_img ${RESUME:+--resume} ;;
   eval)
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
