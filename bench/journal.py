@@ -24,6 +24,11 @@ def _default(o):
     raise TypeError(f"cannot serialise {type(o).__name__}")
 
 
+def _plain(row: dict) -> dict:
+    """A Parquet row as the journal wrote it: arrays as lists (missing values stay NaN or null)."""
+    return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in row.items()}
+
+
 def read_jsonl(path: Path) -> list[dict]:
     if not path.exists():
         return []
@@ -41,6 +46,8 @@ class Journal:
     def __init__(self, folder: Path):
         self.folder = Path(folder)
         self.ep_path, self.dec_path = self.folder / "episodes.jsonl", self.folder / "decodes.jsonl"
+        if not self.ep_path.exists() and (self.folder / "episodes.parquet").exists():
+            self._seed_from_parquet()      # a run as committed (journals are not): its rows, not a fresh start
         self.episodes = read_jsonl(self.ep_path)
         done = {tuple(r[k] for k in EPISODE_KEY) for r in self.episodes}
         self.decodes = [r for r in read_jsonl(self.dec_path) if tuple(r[k] for k in EPISODE_KEY) in done]
@@ -53,6 +60,16 @@ class Journal:
                 tmp = path.with_suffix(".tmp")
                 tmp.write_text("".join(json.dumps(r, default=_default) + "\n" for r in rows))
                 os.replace(tmp, path)
+
+    def _seed_from_parquet(self):
+        """Journals from a finished compaction, so `--resume` on a clone (where *.jsonl is ignored by git) keeps the
+        committed episodes and the compaction at its end does not overwrite them with the new ones alone."""
+        for name, path in (("episodes.parquet", self.ep_path), ("decodes.parquet", self.dec_path)):
+            src = self.folder / name
+            rows = pd.read_parquet(src).to_dict("records") if src.exists() else []
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text("".join(json.dumps(_plain(r), default=_default) + "\n" for r in rows))
+            os.replace(tmp, path)
 
     def done(self) -> set[tuple]:
         return {tuple(r[k] for k in EPISODE_KEY) for r in self.episodes}

@@ -234,3 +234,32 @@ def test_composed_teacher_reads_the_rows_the_stage_perceives(tmp_path):
         model.prefill({**pre, "instruction": torch.as_tensor(np.stack([itok2.encode("stack cubes")] * 2))})
     policy = TokenPolicy(model, atok, itok2, "ar")
     assert policy.keys == ["proprio", "image", "wrist_image"] and policy.env_kwargs == {"image_size": 32, "wrist": True}
+
+
+def test_distilling_a_composed_teacher_keeps_its_perception_stage(tmp_path):
+    """models.distill on a pixel policy (a teacher with the stage inside): the student learns, the stage it reads
+    the frames with stays the teacher's, weight for weight (its rows carry no gradient, so nothing trains it)."""
+    from models.checkpoint import load_checkpoint, save_checkpoint
+    from models.distill import collect_trajectories, load_trajectories, train_student
+    from models.perception import with_perception
+    from models.synthetic import random_model
+    from models.tokenizers import ActionTokenizer, InstructionTokenizer
+    plain = random_model("tiny", weight_std=0.3, state_dim=0, object_slots=3, object_cols=12, proprio_dim=9)
+    atok, itok = ActionTokenizer(np.full(7, -1.0), np.full(7, 1.0)), InstructionTokenizer(max_len=16)
+    torch.manual_seed(2)
+    teacher = with_perception(plain, ObjectPerception(_cfg()).eval(), itok).eval()
+    path = save_checkpoint(tmp_path / "teacher", teacher, atok, itok, {"hyper": {"obs_keys": ["proprio", "image"]}})
+    n, g = 24, np.random.default_rng(0)
+    data = {"instruction": np.stack([itok.encode(_cfg()["instructions"][i % 2]) for i in range(n)]),
+            "image": g.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
+            "wrist_image": g.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
+            "proprio": g.normal(size=(n, 9)).astype(np.float32),
+            "actions": g.uniform(-1, 1, (n, teacher.cfg.chunk, 7)).astype(np.float32)}
+    gt = torch.as_tensor(atok.encode(data["actions"]).reshape(n, -1))
+    traj = load_trajectories(collect_trajectories(teacher, atok, data, gt, np.arange(n), tmp_path / "t.h5", batch=8))
+    train_student(path, tmp_path / "student", data, traj, np.arange(n), steps=3, batch=8, lr=1e-2, w=1.0,
+                  labels="teacher", consistency=True, delta_q=0.9, seed=0, record_extra={})
+    student = load_checkpoint(tmp_path / "student")[0]
+    t, s = teacher.state_dict(), student.state_dict()
+    assert all(torch.equal(t[k], s[k]) for k in t if k.startswith("perceive"))
+    assert not all(torch.equal(t[k], s[k]) for k in t if not k.startswith("perceive"))

@@ -257,3 +257,22 @@ def test_exit_point_grid_needs_every_cell():
         {"model": {"student": "student_states"}})
     assert exit_point_markdown(named) == md.replace("student = student", "student = student_states")
     assert exit_point_markdown(pd.concat([named, named.assign(model="third")])) is None   # which student?
+
+
+def test_resume_of_a_committed_run_keeps_its_episodes(tiny_ckpt, tmp_path):
+    """A clone holds a run's Parquet files but not its journals (*.jsonl is ignored by git): --resume must start from
+    the Parquet rows, not run everything again and overwrite them."""
+    out = tmp_path / "committed"
+    args = ["--decoder", "ar", "--model", str(tiny_ckpt), "--tasks", "reach", "--episodes", "3", "--out", str(out)]
+    assert run(args) == 0
+    eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+    eps[eps["episode"] < 2].to_parquet(out / "episodes.parquet", index=False)    # as if it stopped after two
+    decs[decs["episode"] < 2].to_parquet(out / "decodes.parquet", index=False)
+    for p in out.glob("*.jsonl"):
+        p.unlink()
+    assert run([*args, "--resume"]) == 0
+    full, full_decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
+    assert sorted(full["episode"]) == [0, 1, 2]
+    kept = full[full["episode"] < 2].sort_values("episode")
+    assert kept["wall_s"].tolist() == eps[eps["episode"] < 2].sort_values("episode")["wall_s"].tolist()  # not rerun
+    assert len(full_decs) == len(decs) and not full_decs.duplicated(["task", "episode", "step"]).any()
