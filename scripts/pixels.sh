@@ -40,11 +40,15 @@
 #                  V5=1: 1,000 steps with --keep 4 (a KL term to teacher_perceived_v5 as it was, so the 500 camera
 #                  demonstrations add the image tokens without undoing what the object teacher learnt from its
 #                  1,000: v2_img and finetune, trained without it, lost 18 and 24 points)
+#   STAGE=distill  V5=1: the CEED student of teacher_perceived_v5_img, student_perceived_v5_img (models.distill: the
+#                  seed's recipe, w = 1, lr 1e-3, every 8th observation of the 500 camera demonstrations, its stage
+#                  frozen; 1,000 steps instead of the object student's 2,500, for time: a step reads 128 image tokens)
+#   STAGE=student  the student's rows beside the teacher's AR on the methods episodes (FIRST, EPISODES as methods)
 #   STAGE=eval     AR over the 500 evaluation episodes (states 0-49 per task)
 #   STAGE=methods  the decoder table, FastV sweep and token-reuse sweep on states EPISODES from FIRST (paired;
 #                  TASKS=a,b to run only those tasks)
 set -euo pipefail
-STAGE=${STAGE:?STAGE: collect | more | layouts | heldout | train | perception | compose | finetune | images | eval | methods}
+STAGE=${STAGE:?STAGE: collect | more | layouts | heldout | train | perception | compose | finetune | images | distill | student | eval | methods}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 T1=can_and_milk_in_bin,cube_and_lemon_on_plate,stack_red_on_green_and_bread_in_bin,stack_three_cubes,open_drawer_and_put_cube_in
 T2=put_cube_in_drawer_and_close,open_box_and_put_lemon_in,close_drawer_and_put_can_on_plate,bread_on_plate_and_milk_in_bin,red_cube_on_plate_and_blue_on_red
@@ -107,6 +111,15 @@ case $STAGE in
       --image-encoder conv --patch 16 --perceive $P --init models/checkpoints/libero_long/teacher_perceived$V \
       --steps ${STEPS:-$ISTEPS} --batch 64 --lr ${LR:-1e-4} --threads 2 --val-share 0.05 --eval-every 500 $IFLAGS \
       --save-every 250 --out models/checkpoints/libero_long/teacher_perceived${V}_img ${RESUME:+--resume} ;;
+  distill)
+    python -m models.distill --suite libero_long --teacher models/checkpoints/libero_long/teacher_perceived${V}_img \
+      --data "$DATA" --every 8 --steps ${STEPS:-1000} --threads 2 --traj runs/distill/libero_long/trajectories${V}_img.h5 \
+      --out models/checkpoints/libero_long/student_perceived${V}_img ${RESUME:+--resume} ;;
+  student)
+    FIRST=${FIRST:-40}; EPISODES=${EPISODES:-10}; S=student_perceived${V}_img; T=teacher_perceived${V}_img
+    python -m bench.run --suite libero_long --episodes $EPISODES --first-episode $FIRST --workers 2 --check-ar \
+      --out results/libero_long/${S}_methods_ep${FIRST}_$((FIRST + EPISODES - 1)) ${RESUME:+--resume} --methods \
+      "ar@$T" "jacobi@$S" "early_exit(sigma=2)@$S" "early_exit(sigma=1)@$S" ;;
   eval)
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
       --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
@@ -120,5 +133,5 @@ case $STAGE in
       "fastv(k=2,ratio=0.25)@$M" "fastv(k=2,ratio=0.5)@$M" "fastv(k=2,ratio=0.75)@$M" \
       "token_reuse(exact=True)@$M" "token_reuse(threshold=0.0)@$M" "token_reuse(threshold=2.0)@$M" \
       "token_reuse(threshold=8.0)@$M" ;;
-  *) echo "STAGE: collect | more | layouts | heldout | train | perception | compose | finetune | images | eval | methods, not $STAGE" >&2; exit 2 ;;
+  *) echo "STAGE: collect | more | layouts | heldout | train | perception | compose | finetune | images | distill | student | eval | methods, not $STAGE" >&2; exit 2 ;;
 esac
