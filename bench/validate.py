@@ -52,7 +52,8 @@ def check_args(a):
 def check_run_folder(a, out: Path, labels: list[str]) -> None:
     """--out must be a folder; a run already there needs --resume, and --resume needs the same run."""
     output_path("--out", out)
-    if (out / "episodes.jsonl").exists() and not a.resume:
+    # a run is its journal, or on a clone (journals are ignored by git) its Parquet file alone
+    if any((out / f).exists() for f in ("episodes.jsonl", "episodes.parquet")) and not a.resume:
         raise Refused(f"--out {out} already holds a run", "--resume to complete it, or another --out")
     meta = out / "meta.json"
     if not (a.resume and meta.exists()):

@@ -177,6 +177,17 @@ def test_bench_run_leaves_the_run_to_resume_as_it_was(argv, meta, needle, inputs
     assert needle in refused(bench_run.main, argv, inputs, tmp_path, monkeypatch, capsys, watch=["run"])
 
 
+def test_bench_run_refuses_a_committed_run_without_resume(inputs, tmp_path, monkeypatch, capsys):
+    """A clone's run folder has Parquet files and no journal (*.jsonl is ignored by git): still a run, kept as it is."""
+    import pandas as pd
+    fake_run(tmp_path / "run")
+    (tmp_path / "run" / "episodes.jsonl").unlink()
+    row = {"method": "ar@teacher", "task": "reach", "episode": 0}
+    pd.DataFrame([row]).to_parquet(tmp_path / "run" / "episodes.parquet")
+    line = refused(bench_run.main, [*RUN[:-1], "{run}"], inputs, tmp_path, monkeypatch, capsys, watch=["run"])
+    assert "already holds a run — valid: --resume to complete it, or another --out" in line
+
+
 def test_bench_run_refuses_episodes_past_the_fixed_initial_states(inputs, tmp_path, monkeypatch, capsys):
     from suites import get_suite
     get_suite("libero_long")    # robosuite's import-time warnings go to the terminal's stderr, not this command's

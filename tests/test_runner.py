@@ -274,5 +274,6 @@ def test_resume_of_a_committed_run_keeps_its_episodes(tiny_ckpt, tmp_path):
     full, full_decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
     assert sorted(full["episode"]) == [0, 1, 2]
     kept = full[full["episode"] < 2].sort_values("episode")
-    assert kept["wall_s"].tolist() == eps[eps["episode"] < 2].sort_values("episode")["wall_s"].tolist()  # not rerun
+    was = eps[eps["episode"] < 2].sort_values("episode")
+    assert kept["wall_s"].tolist() == was["wall_s"].tolist()                    # kept, not run again
     assert len(full_decs) == len(decs) and not full_decs.duplicated(["task", "episode", "step"]).any()
