@@ -29,6 +29,13 @@ def _plain(row: dict) -> dict:
     return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in row.items()}
 
 
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    """A journal file holding exactly `rows`, replaced atomically."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(json.dumps(r, default=_default) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
 def read_jsonl(path: Path) -> list[dict]:
     if not path.exists():
         return []
@@ -57,19 +64,14 @@ class Journal:
         """Rewrite the journals without torn lines or orphan decode rows, so appends start on a clean line."""
         for path, rows in ((self.ep_path, self.episodes), (self.dec_path, self.decodes)):
             if path.exists():
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text("".join(json.dumps(r, default=_default) + "\n" for r in rows))
-                os.replace(tmp, path)
+                _write_rows(path, rows)
 
     def _seed_from_parquet(self):
         """Journals from a finished compaction, so `--resume` on a clone (where *.jsonl is ignored by git) keeps the
         committed episodes and the compaction at its end does not overwrite them with the new ones alone."""
         for name, path in (("episodes.parquet", self.ep_path), ("decodes.parquet", self.dec_path)):
             src = self.folder / name
-            rows = pd.read_parquet(src).to_dict("records") if src.exists() else []
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text("".join(json.dumps(_plain(r), default=_default) + "\n" for r in rows))
-            os.replace(tmp, path)
+            _write_rows(path, [_plain(r) for r in pd.read_parquet(src).to_dict("records")] if src.exists() else [])
 
     def done(self) -> set[tuple]:
         return {tuple(r[k] for k in EPISODE_KEY) for r in self.episodes}

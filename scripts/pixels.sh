@@ -66,6 +66,7 @@ elif [ -n "${V2:-}" ]; then V=_v2; PDATA=$DATA,${DATA//wrist_/wrist_more_}; PSTE
 P=models/checkpoints/libero_long/perception_pixels$V
 ISTEPS=2000; IFLAGS=; if [ -n "${V5:-}" ]; then ISTEPS=1000; IFLAGS="--keep 4"; fi   # STAGE=images
 M=$(basename "$OUT")
+FIRST=${FIRST:-40}; EPISODES=${EPISODES:-10}   # STAGE=methods and student; the suite has 50 fixed initial states (0-49)
 cam="--suite libero_long --image-size 128 --wrist --no-progress"   # the camera collections
 case $STAGE in
   collect|more)
@@ -116,7 +117,7 @@ case $STAGE in
       --data "$DATA" --every 8 --steps ${STEPS:-1000} --threads 2 --traj runs/distill/libero_long/trajectories${V}_img.h5 \
       --out models/checkpoints/libero_long/student_perceived${V}_img ${RESUME:+--resume} ;;
   student)
-    FIRST=${FIRST:-40}; EPISODES=${EPISODES:-10}; S=student_perceived${V}_img; T=teacher_perceived${V}_img
+    S=student_perceived${V}_img; T=teacher_perceived${V}_img
     python -m bench.run --suite libero_long --episodes $EPISODES --first-episode $FIRST --workers 2 --check-ar \
       --out results/libero_long/${S}_methods_ep${FIRST}_$((FIRST + EPISODES - 1)) ${RESUME:+--resume} --methods \
       "ar@$T" "jacobi@$S" "early_exit(sigma=2)@$S" "early_exit(sigma=1)@$S" ;;
@@ -124,7 +125,6 @@ case $STAGE in
     python -m bench.run --suite libero_long --methods "ar@$M" --episodes 50 --workers 2 \
       --out results/libero_long/${M}_ar ${RESUME:+--resume} ;;
   methods)
-    FIRST=${FIRST:-40}; EPISODES=${EPISODES:-10}   # the suite has 50 fixed initial states (0-49)
     python -m bench.run --suite libero_long --episodes $EPISODES --first-episode $FIRST --workers 2 --check-ar \
       ${TASKS:+--tasks $TASKS} \
       --out results/libero_long/${M}_methods_ep${FIRST}_$((FIRST + EPISODES - 1)) ${RESUME:+--resume} --methods \
