@@ -38,19 +38,19 @@ reference: setup
 	rm -rf results/$(SUITE)/bench
 	$(BIN)/python -m bench.run --suite $(SUITE) --preset bench --episodes $(EPISODES) --workers $(WORKERS) \
 		--out results/$(SUITE)/bench
-	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out results/micro
+	$(BIN)/python -m bench.tools.micro --size 3m --chunk 4 --action-dim 7 --out results/micro
 	git --no-pager diff --stat -- results/$(SUITE)/bench results/micro || true
 
 bench-decoders: setup
-	$(BIN)/python -m bench.micro --size 3m --chunk 4 --action-dim 7 --out runs/micro
+	$(BIN)/python -m bench.tools.micro --size 3m --chunk 4 --action-dim 7 --out runs/micro
 
 # Speed-ratio gate: wall-clock speedups vs AR, side by side in one process, against results/regress/baseline.json
 bench-regress: setup
-	$(BIN)/python -m bench.regress check --tolerance 0.15
+	$(BIN)/python -m bench.tools.regress check --tolerance 0.15
 
 # Regenerate the baseline (deterministic counts + one side-by-side wall-clock run); review it with `git diff`
 baseline: setup
-	$(BIN)/python -m bench.regress baseline
+	$(BIN)/python -m bench.tools.regress baseline
 	git --no-pager diff --stat -- results/regress/baseline.json || true
 
 clean:

@@ -77,7 +77,7 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
             was = Path(rec.get("teacher", "?")).name
             now = shipped_path(ck.parent.parent.name, was)
             words.append(f"of {now.name} (then named {was})" if now is not None and now.name != was else f"of {was}")
-            if "alpha" in rec:          # models.interpolate
+            if "alpha" in rec:          # training.interpolate
                 words.append(f"interpolated {1 - rec['alpha']:g} {Path(rec['a']).name} + {rec['alpha']:g} "
                              f"{Path(rec['b']).name}")
             else:
@@ -124,7 +124,7 @@ def make_method(suite: str, decoder: str, options: dict | None = None, model: st
             if not has_student(suite):
                 raise FileNotFoundError(f"{alias!r} needs the consistency-distilled student of suite {suite!r} "
                                         f"({checkpoint_path(suite, 'student')}); valid: a student there, trained "
-                                        f"with `python -m models.distill --suite {suite}`, or {alias}@FOLDER")
+                                        f"with `python -m training.distill --suite {suite}`, or {alias}@FOLDER")
             model = default_model
     elif decoder not in REGISTRY:
         raise KeyError(f"unknown decoder {decoder!r}; valid: {', '.join(sorted([*REGISTRY, *ALIASES]))}")

@@ -14,14 +14,14 @@ import time
 from pathlib import Path
 
 from models.checkpoint import suite_names
-from suites.cli import Parser, command, int_at_least, refusing
+from common.cli import Parser, command, int_at_least, refusing
 
-from .env_info import environment
-from .executors import EXECUTORS, connect, execute, make_units
-from .journal import Journal
-from .methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
-from .validate import check_args, check_executor, check_models, check_run_folder
-from .worker import WARMUP_CALLS
+from common.provenance import environment
+from bench.execution.executors import EXECUTORS, connect, execute, make_units
+from bench.execution.journal import Journal
+from bench.methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
+from bench.validate import check_args, check_executor, check_models, check_run_folder
+from bench.execution.worker import WARMUP_CALLS
 
 def list_everything() -> str:
     from decoders import REGISTRY
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
     for m in methods:
         print(f"  {m.label}: model {m.model} ({checkpoint_path(a.suite, m.model) if m.policy == 'token' else '-'})")
     # run_id: a Ray worker process outlives a run and rebuilds its state for the next; test_crash: tests only
-    # (bench.worker._crash_for_test), carried in the config so that it reaches workers of any executor
+    # (bench.execution.worker._crash_for_test), carried in the config so that it reaches workers of any executor
     wcfg = {**config, "methods": methods, "out": str(out), "checkpoints": checkpoints,
             "run_id": f"{out.resolve()}@{time.time()}", "test_crash": os.environ.get("VLA_TEST_CRASH")}
     status = "complete"
@@ -178,7 +178,7 @@ def main(argv=None) -> int:
         meta.update(status=status, wall_s=time.perf_counter() - t0, episodes_done=len(journal.episodes))
         meta_path.write_text(json.dumps(meta, indent=2, default=str))
     if status == "complete":
-        from .summary import write_summary
+        from bench.report.summary import write_summary
         print(write_summary(out, meta, with_plots=not a.no_plots))
     return 0 if status == "complete" else 130
 

@@ -1,7 +1,7 @@
 """What bench.run checks in the driver before it writes anything (DESIGN.md, "Execution"): the suite, tasks and
 episode range; flags that would be silently ignored; the run folder and --resume; and every method against its own
 model: each checkpoint is loaded once here, each decoder's options resolved against it, the execution horizon
-checked against its chunk. Workers then load the folders validated here. A refusal is `suites.cli.Refused`.
+checked against its chunk. Workers then load the folders validated here. A refusal is `common.cli.Refused`.
 """
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import re
 from pathlib import Path
 
 from decoders import get_decoder
-from suites.cli import Refused, output_path, refusal, refusing
+from common.cli import Refused, output_path, refusal, refusing
 
-from .methods import CHECKPOINTS, checkpoint_path
-from .policy import check_execute
+from bench.methods import CHECKPOINTS, checkpoint_path
+from bench.execution.policy import check_execute
 
 DECODER_FLAGS = (("sigma", "--sigma"), ("init", "--init"), ("fastv_k", "--fastv-k"), ("fastv_ratio", "--fastv-ratio"))
 EPISODE_LIMIT = 1_000_000        # suites.base.episode_seed's range
@@ -80,7 +80,7 @@ def check_run_folder(a, out: Path, labels: list[str]) -> None:
 
 def check_executor(a) -> None:
     """--executor / --address: an address only for Ray, and Ray importable when asked for."""
-    from .executors import RAY_INSTALL, ray_available
+    from bench.execution.executors import RAY_INSTALL, ray_available
     if a.address and a.executor != "ray":
         raise Refused(f"--address {a.address} without --executor ray would be ignored",
                       "--executor ray --address ADDR, or no --address")
@@ -145,7 +145,7 @@ def resolve_on(model, decoder: str, opts: dict, who: str, model_name: str = "") 
 
 
 def check_micro(model, methods, out: str | None) -> None:
-    """bench.micro: every method resolves on the model, and plain ar (what speedups divide by) is among them."""
+    """bench.tools.micro: every method resolves on the model, and plain ar (what speedups divide by) is among them."""
     if model.tokens_per_chunk < 2:
         raise Refused(f"a chunk of {model.tokens_per_chunk} token", "--chunk x --action-dim >= 2 (block costs "
                       "compare a 1-token and an n-1 token forward)")

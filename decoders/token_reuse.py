@@ -41,7 +41,7 @@ def _renew(reference: torch.Tensor, frame: torch.Tensor, changed: torch.Tensor, 
 def prefill_token_reuse(model, prefix, threshold: float = 0.0, exact: bool = False, carry=None, **_):
     if carry is None:
         raise ValueError("token_reuse keeps each episode's keys and values between calls: run it through a policy "
-                         "(bench.policy.TokenPolicy passes carry=), not as a one-off decode")
+                         "(bench.execution.policy.TokenPolicy passes carry=), not as a one-off decode")
     cams = model.cameras
     B, P = prefix["instruction"].shape[0], model.cfg.prefix_len
     if len(carry) != B:

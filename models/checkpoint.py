@@ -12,8 +12,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from .tokenizers import ActionTokenizer, InstructionTokenizer
-from .transformer import ModelConfig, TokenModel
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
+from models.transformer import ModelConfig, TokenModel
 
 FORMAT = "vla-decode-bench/checkpoint/v1"
 
@@ -25,7 +25,7 @@ class CheckpointError(ValueError):
 def save_checkpoint(path: str | Path, model: TokenModel, action_tok: ActionTokenizer,
                     instr_tok: InstructionTokenizer, record: dict | None = None) -> Path:
     if getattr(model, "is_hf", False):         # a `transformers` LM: its own save_pretrained folder (models/hf.py)
-        from .hf import save_hf_checkpoint
+        from models.hf import save_hf_checkpoint
         return save_hf_checkpoint(path, model, action_tok, instr_tok, record)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -41,7 +41,7 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
                     dtype=torch.float32, device="cpu", attn: str | None = None):
     """-> (model in eval mode, ActionTokenizer, InstructionTokenizer, config dict). Our format or an HF one
     (models/hf.py: `attn` chooses its attention, e.g. eager for FastV)."""
-    from .hf import HF_FORMAT
+    from models.hf import HF_FORMAT
     path = Path(path)
     cfg_file, w_file = path / "config.json", path / "model.safetensors"
     hf = False
@@ -52,7 +52,7 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
     for f in (cfg_file,) if hf else (cfg_file, w_file):
         if not f.is_file():
             raise CheckpointError(f"checkpoint file missing: {f}; valid: a checkpoint folder holding config.json "
-                                  "and model.safetensors (`python -m models.train` writes one)")
+                                  "and model.safetensors (`python -m training.train` writes one)")
     try:
         cfg = json.loads(cfg_file.read_text())
         if cfg.get("format") not in (FORMAT, HF_FORMAT):
@@ -73,12 +73,12 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
         raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}; "
                               "valid: a tokenizer of the model's action_dim")
     if hf:
-        from .hf import load_hf_model
+        from models.hf import load_hf_model
         try:
             model = load_hf_model(path, cfg["model"], attn=attn)
         except (OSError, ValueError) as e:
             raise CheckpointError(f"{path}: cannot load the HF checkpoint ({type(e).__name__}: {e}); valid: a folder "
-                                  "`python -m models.train --arch ...` wrote") from e
+                                  "`python -m training.train --arch ...` wrote") from e
         return model.to(device, dtype).eval(), atok, itok, cfg
     try:
         weights = load_file(str(w_file))
@@ -96,7 +96,7 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
 
 
 def _model_config(cfg: dict):
-    from .hf import HF_FORMAT, HFConfig
+    from models.hf import HF_FORMAT, HFConfig
     return (HFConfig if cfg["format"] == HF_FORMAT else ModelConfig)(**cfg["model"])
 
 

@@ -1,4 +1,4 @@
-"""--device / --dtype for every entry point (bench.run, bench.micro, models.train, models.distill): one parser, one
+"""--device / --dtype for every entry point (bench.run, bench.tools.micro, training.train, training.distill): one parser, one
 check, one synchronise. Checked before any work: a CUDA request on a machine without CUDA fails at once."""
 from __future__ import annotations
 

@@ -523,7 +523,7 @@ def load_hf_model(path, model_cfg: dict, attn: str | None = None) -> HFTokenMode
     for f in (path / "lm" / "config.json", path / "projector.safetensors"):
         if not f.is_file():
             raise FileNotFoundError(f"HF checkpoint file missing: {f} (a folder holds config.json, lm/ and "
-                                    "projector.safetensors; train one with `python -m models.train --arch llama`)")
+                                    "projector.safetensors; train one with `python -m training.train --arch llama`)")
     model = HFTokenModel(cfg, lm=load_hf_lm(path / "lm", cfg))
     missing, unexpected = model.load_state_dict(load_file(str(path / "projector.safetensors")), strict=False)
     missing = [k for k in missing if not k.startswith("lm.")]

@@ -1,7 +1,7 @@
 """A perception stage for camera policies (issue 27): every object's pose from the agent view and the wrist camera.
 
 The per-object-token teacher succeeds from exact object rows (76.4%) and still succeeds with about a centimetre of
-error in them, nothing at 3 cm (scripts/object_noise_tolerance.py); the pixel policies' image tokens place objects
+error in them, nothing at 3 cm (experiments/probes/object_noise_tolerance.py); the pixel policies' image tokens place objects
 at 5-7 cm. Their tokens come from a stride-16 stem (one token per 16 x 16 patch, one object's width), so a position
 finer than a patch must be coded in the features. This stage keeps the resolution instead: a small CNN at stride 4
 ends in K heatmaps whose spatial softmax gives K keypoints in image coordinates (robomimic's default image encoder;
@@ -238,7 +238,7 @@ def load_perception(path) -> ObjectPerception:
 def with_perception(model, stage: ObjectPerception, instr_tok):
     """An object-token TokenModel -> the same weights with `stage` inside it (ModelConfig.perceive), frozen: its
     object rows come from the frames. The stage's tasks are matched by this model's instruction tokens."""
-    from .transformer import ModelConfig, TokenModel
+    from models.transformer import ModelConfig, TokenModel
     if not model.cfg.object_slots:
         raise ValueError("the model reads no object rows (object_slots 0); valid: an object-token model "
                          "(models/checkpoints/libero_long/teacher, or --obs objects,proprio)")
@@ -257,8 +257,8 @@ def with_perception(model, stage: ObjectPerception, instr_tok):
 def compose(teacher, perception, out) -> Path:
     """The object-state teacher with the perception stage inside it (ModelConfig.perceive): its object rows come from
     the frames, so the checkpoint runs on pixels, proprioception and the instruction alone, with every decoder."""
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .data import render_record
+    from models.checkpoint import load_checkpoint, save_checkpoint
+    from training.data import render_record
     model, atok, itok, cfg = load_checkpoint(teacher)
     stage = load_perception(perception)
     composed = with_perception(model, stage, itok)
@@ -357,8 +357,8 @@ def main(argv=None) -> None:
         a = p.parse_args(argv[1:])
         print(f"saved {compose(a.teacher, a.perception, a.out)}")
         return
-    from models.data import object_stats, render_record
-    from models.train import git_rev, split_demos
+    from training.data import object_stats, render_record
+    from training.train import git_rev, split_demos
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="demonstration files with image, wrist_image and objects")
     p.add_argument("--out", required=True)
@@ -378,7 +378,7 @@ def main(argv=None) -> None:
     p.add_argument("--lr-new", type=float, help="peak lr of the parameters --init's stage lacks (default --lr)")
     p.add_argument("--init", help="start from this stage's weights and normalisation (the same tasks, keypoints and "
                    "width); parameters it lacks (--film's, which start at zero) start as new")
-    p.add_argument("--val-share", type=float, default=0.05, help="held-out demonstrations (models.train's split)")
+    p.add_argument("--val-share", type=float, default=0.05, help="held-out demonstrations (training.train's split)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--eval-every", type=int, default=500)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .transformer import ModelConfig, TokenModel
+from models.transformer import ModelConfig, TokenModel
 
 SIZES = {  # name -> (d_model, n_layers, n_heads); "3m" is the default ~3 M parameter model
     "tiny": (64, 2, 2),

@@ -267,7 +267,7 @@ class TokenModel(nn.Module):
             self.register_buffer("objects_mean", torch.zeros(cfg.object_cols))
             self.register_buffer("objects_std", torch.ones(cfg.object_cols))
         if cfg.perceive:
-            from .perception import ObjectPerception
+            from models.perception import ObjectPerception
             p = cfg.perceive
             if (cfg.object_slots, cfg.object_cols, cfg.proprio_dim) != (p["slots"], 12, 9):
                 raise ValueError(f"a perception stage fills {p['slots']} object rows of 12 numbers from 9 proprio "
@@ -556,7 +556,7 @@ class TokenModel(nn.Module):
 
         `action_inputs` (default: `actions`) are the tokens fed in, so consistency training can feed a Jacobi state Y
         and read the predictions at every position in one pass. `hidden`: also return the last layer's states of
-        the perception tokens (B, n_perception, d), for a training-only auxiliary head (models/aux_objects.py).
+        the perception tokens (B, n_perception, d), for a training-only auxiliary head (training/aux_objects.py).
         """
         inp = actions if action_inputs is None else action_inputs
         P = self.cfg.prefix_len

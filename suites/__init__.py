@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import importlib
 
-from .base import Suite, Task, episode_seed
+from suites.base import Suite, Task, episode_seed
 
 SUITES = {"metaworld": "suites.metaworld", "libero_long": "suites.libero_long"}
 

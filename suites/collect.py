@@ -36,9 +36,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import h5py
 import numpy as np
 
-from . import get_suite
-from .base import DEFAULT_IMAGE_SIZE
-from .cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
+from suites import get_suite
+from suites.base import DEFAULT_IMAGE_SIZE
+from common.cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
 
 
 def stats_path(out_path: str | os.PathLike) -> Path:

@@ -16,7 +16,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .base import Suite, Task
+from suites.base import Suite, Task
 
 MAX_STEPS = 500   # Meta-World's own max_path_length; its env raises if stepped past it
 

@@ -2,7 +2,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-# A command that hits a bug re-raises it (suites.cli.command), so a failing test shows the traceback, not one line.
+# A command that hits a bug re-raises it (common.cli.command), so a failing test shows the traceback, not one line.
 os.environ.setdefault("VLA_DEBUG", "1")
 
 import numpy as np  # noqa: E402

@@ -13,7 +13,7 @@ def test_adding_a_decoder_shows_the_real_file():
 
 
 def test_summary_definitions_are_metrics_md_verbatim():
-    from bench.summary import DEFINITIONS
+    from bench.report.summary import DEFINITIONS
     doc = (ROOT / "docs" / "metrics.md").read_text()
     body = DEFINITIONS.split("\n", 1)[1]
     assert body in doc and body.count("\n- ") >= 8           # the whole list, not a fragment

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from functools import partial
 
-from ..base import Suite, Task
-from ..quiet import quiet_robosuite
+from suites.base import Suite, Task
+from suites.quiet import quiet_robosuite
 
 quiet_robosuite()        # before anything in this package imports robosuite
 
@@ -20,18 +20,18 @@ N_INIT_STATES = 50
 
 
 def _make_env(spec, suite, **kwargs):
-    from .env import LiberoLongEnv          # robosuite import is slow; only pay it when an env is built
+    from suites.libero_long.env import LiberoLongEnv          # robosuite import is slow; only pay it when an env is built
     # reset(options={"init_state": i, "split": "eval"}) goes through Suite.seed, which range-checks i
     return LiberoLongEnv(spec, seed_fn=lambda split, i: suite.seed(spec.name, split, i), **kwargs)
 
 
 def _make_expert(spec):
-    from .expert import ScriptedExpert
+    from suites.libero_long.expert import ScriptedExpert
     return ScriptedExpert(spec)
 
 
 def make_suite() -> Suite:
-    from .tasks import TASKS
+    from suites.libero_long.tasks import TASKS
     tasks = {}
     for spec in TASKS:
         layout = [f"{it.name}.pos[3],quat_wxyz[4]" for it in spec.items]

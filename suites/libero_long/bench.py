@@ -10,7 +10,7 @@ import json
 import time
 from pathlib import Path
 
-from . import make_suite
+from suites.libero_long import make_suite
 
 
 def rollout_rate(task, env, steps, touch_image):

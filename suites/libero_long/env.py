@@ -19,11 +19,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ..base import DEFAULT_IMAGE_SIZE
-from .predicates import evaluate
-from .scene import LongHorizonScene
-from .tasks import KINDS, MAX_ITEMS
-from . import objects as O
+from suites.base import DEFAULT_IMAGE_SIZE
+from suites.libero_long.predicates import evaluate
+from suites.libero_long.scene import LongHorizonScene
+from suites.libero_long.tasks import KINDS, MAX_ITEMS
+from suites.libero_long import objects as O
 
 OBJECT_COLS = 13       # kind index, pos(3), quat wxyz(4), pos - eef(3), joint, has_joint
 
@@ -322,7 +322,7 @@ def upgrade_demo_file(path) -> int:
     """Bring a demo file collected before the eef-relative features existed up to the current state layout, in
     place (`python -m suites.libero_long.env upgrade FILE...`); returns how many demos were changed."""
     import h5py
-    from .tasks import TASKS
+    from suites.libero_long.tasks import TASKS
     specs = {t.name: t for t in TASKS}
     changed = 0
     with h5py.File(path, "a") as f:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import make_suite
+from suites.libero_long import make_suite
 
 
 def run_episode(suite, task, env, expert, index, split="eval"):

@@ -20,8 +20,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import objects as O
-from .scene import TABLE_TOP
+from suites.libero_long import objects as O
+from suites.libero_long.scene import TABLE_TOP
 
 KP, KR = 12.0, 2.0
 Z_CARRY = TABLE_TOP + 0.25

@@ -15,7 +15,7 @@ from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.arenas import TableArena
 from robosuite.models.tasks import ManipulationTask
 
-from . import objects as O
+from suites.libero_long import objects as O
 
 TABLE_SIZE = (0.9, 1.2, 0.05)
 TABLE_TOP = 0.8

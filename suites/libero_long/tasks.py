@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .predicates import Closed, In, On, Open, Stacked
-from .scene import Item
+from suites.libero_long.predicates import Closed, In, On, Open, Stacked
+from suites.libero_long.scene import Item
 
 MAX_STEPS = 520
 NEAR = (-0.22, 0.02)          # x band of loose objects, within easy reach

@@ -1,0 +1,167 @@
+"""What runs in a worker process (a pool process or a Ray worker): its state, built once per process (the suite,
+environments by task, policies by method), and `run_unit`, which runs one unit of work and yields one
+(episode row, decode rows) pair as each of its episodes finishes.
+
+A unit is (method index, task, episodes). With --batch-envs 1 it is one episode, rolled out alone; with B > 1 it is
+a share of one (method, task)'s episodes, stepped by B environments in lockstep (bench.execution.batched) whose prefixes are
+decoded as one batch. Either way an episode's seed is suite.seed(task, 'eval', episode), so outcomes do not depend
+on the executor, the worker or the batch.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import resource
+from pathlib import Path
+
+from bench.methods import checkpoint_path
+
+WARMUP_CALLS = 3
+_W: dict = {}      # per-worker state: config, envs by (task, env kwargs), policies by method (built once per worker)
+
+
+def init_worker(cfg: dict) -> None:
+    import torch
+    torch.set_num_threads(cfg["threads_per_worker"])
+    from suites import get_suite
+    _W.clear()
+    _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, slots={}, warm=set())
+
+
+def ensure_worker(cfg: dict) -> None:
+    """A Ray worker process runs tasks of any run: (re)build the state when the run is another than the last."""
+    if _W.get("cfg", {}).get("run_id") != cfg["run_id"]:
+        init_worker(cfg)
+
+
+def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None, folder: str | None = None,
+                 device: str = "cpu", dtype: str = "float32", action_space: str = "bins"):
+    from bench.execution.policy import ExpertPolicy, RandomPolicy, TokenPolicy
+    if method.policy == "expert":
+        return ExpertPolicy()
+    if method.policy == "random":
+        return RandomPolicy(suite.action_dim, chunk=4, seed=seed)
+    from models.checkpoint import load_checkpoint
+    from models.device import DTYPES
+    # the folder the driver validated (bench.validate), else the method's own name for it; FastV reads attention
+    # probabilities, so a `transformers` model is loaded with eager attention for it
+    model, atok, itok, _ = load_checkpoint(folder or checkpoint_path(suite.name, method.model), suite=suite.name,
+                                           action_dim=suite.action_dim, device=device, dtype=DTYPES[dtype],
+                                           attn="eager" if method.decoder == "fastv" else None)
+    if getattr(model, "is_hf", False):
+        model.action_space = action_space
+    return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
+                       name=method.label, execute=execute)
+
+
+def _policy(mi: int):
+    cfg, method = _W["cfg"], _W["cfg"]["methods"][mi]
+    if mi not in _W["policies"]:
+        _W["policies"][mi] = build_policy(method, _W["suite"], cfg["check_ar"], cfg["seed"], cfg.get("execute"),
+                                          cfg.get("checkpoints", {}).get(method.label),
+                                          cfg["device"], cfg["dtype"], cfg["action_space"])
+    return _W["policies"][mi]
+
+
+def _env_kwargs(policy) -> dict:
+    """What the policy needs its environments built with (a camera policy: its frame size and cameras), {} for the
+    defaults; environments are kept per (task, these), so methods with other frames get their own."""
+    return dict(getattr(policy, "env_kwargs", None) or {})
+
+
+def _env_key(task_name: str, kwargs: dict) -> tuple:
+    return task_name, tuple(sorted(kwargs.items()))
+
+
+def _slots(mi: int, task_name: str, b: int) -> list[tuple]:
+    """b (environment, policy) pairs for lockstep rollouts: one environment instance and one per-episode policy
+    state per slot; token policies share one model (TokenPolicy.spawn), the others are cheap to build again."""
+    base = _policy(mi)
+    envs = _W["slot_envs"] = _W.get("slot_envs", {})
+    task, kw = _W["suite"].task(task_name), _env_kwargs(base)
+    have = envs.setdefault(_env_key(task_name, kw), [])
+    have += [task.make_env(**kw) for _ in range(b - len(have))]
+    pols = _W["slots"].setdefault(mi, [base])
+    while len(pols) < b:
+        pols.append(base.spawn() if hasattr(base, "spawn") else build_policy(
+            _W["cfg"]["methods"][mi], _W["suite"], False, _W["cfg"]["seed"]))
+    return list(zip(have[:b], pols[:b]))
+
+
+def run_unit(unit: tuple[int, str, tuple[int, ...]]):
+    """Yield (episode row, decode rows) for each episode of the unit, as each finishes."""
+    from bench.execution.batched import run_lockstep
+    from bench.execution.rollout import run_episode
+    mi, task_name, episodes = unit
+    cfg, suite = _W["cfg"], _W["suite"]
+    method, task = cfg["methods"][mi], suite.task(task_name)
+    b = min(cfg.get("batch_envs", 1), len(episodes))
+    warm = 0 if mi in _W["warm"] or method.policy != "token" else WARMUP_CALLS
+    if b == 1:
+        policy = _policy(mi)
+        kw = _env_kwargs(policy)
+        key = _env_key(task_name, kw)
+        if key not in _W["envs"]:
+            _W["envs"][key] = task.make_env(**kw)
+        env = _W["envs"][key]
+        for e in episodes:
+            seed = suite.seed(task_name, "eval", e)
+            ep, decs = run_episode(env, policy, task, seed, _trace(mi, task, e, seed, policy), warmup_calls=warm)
+            _W["warm"].add(mi)
+            warm = 0
+            yield _rows(mi, task_name, e, seed, ep, decs, 1)
+        return
+    runs = run_lockstep(_slots(mi, task_name, b), task, list(episodes), lambda e: suite.seed(task_name, "eval", e),
+                        lambda e, seed, policy: _trace(mi, task, e, seed, policy), warm)
+    for e, seed, ep, decs in runs:
+        _W["warm"].add(mi)
+        yield _rows(mi, task_name, e, seed, ep, decs, b)
+
+
+def _trace(mi: int, task, episode: int, seed: int, policy):
+    cfg = _W["cfg"]
+    if not cfg["trace"]:
+        return None
+    from bench.execution.trace import EpisodeTrace
+    method = cfg["methods"][mi]
+    path = Path(cfg["out"]) / "traces" / _safe(method.label) / f"{task.name}_ep{episode:03d}.rrd"
+    return EpisodeTrace(path, f"{method.label}/{task.name}/{episode}", task.instruction,
+                        {"method": method.label, "task": task.name, "episode": episode, "seed": seed},
+                        has_camera=getattr(policy, "needs_image", False))
+
+
+def _rows(mi, task_name, episode, seed, ep, decs, batch_envs):
+    _crash_for_test(task_name, episode)
+    method = _W["cfg"]["methods"][mi]
+    key = {"method": method.label, "task": task_name, "episode": episode}
+    ep = {"suite": _W["suite"].name, **key, "seed": seed, "decoder": method.alias or method.decoder,
+          "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts), **ep,
+          "batch_envs": batch_envs, "worker_pid": os.getpid(),
+          "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return ep, [{**key, **d} for d in decs]
+
+
+def _crash_for_test(task_name: str, episode: int) -> None:
+    """Tests only (tests/test_executors.py): VLA_TEST_CRASH=TASK:EPISODE:MARKER kills this worker process the first
+    time that episode finishes (before its rows are returned), leaving MARKER so that its rerun goes through: how
+    a lost worker is simulated."""
+    spec = _W["cfg"].get("test_crash")        # the driver's VLA_TEST_CRASH, carried in the config to any executor
+    if not spec:
+        return
+    task, ep, marker = spec.split(":", 2)
+    if (task, int(ep)) == (task_name, episode) and not os.path.exists(marker):
+        Path(marker).write_text(str(os.getpid()))
+        os._exit(17)
+
+
+def _sigma(method) -> int | None:
+    """The method's exit point with the decoder's default filled in (early_exit without sigma= runs at 16)."""
+    if method.policy != "token":
+        return None
+    from decoders import get_decoder
+    return get_decoder(method.decoder).resolve(None, **method.opts).get("sigma")
+
+
+def _safe(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", s)

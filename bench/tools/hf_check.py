@@ -1,0 +1,133 @@
+"""Exactness of every decoder on `transformers` LMs, counted:  python -m bench.tools.hf_check [--dtypes float64,float32]
+
+On random-weight LMs of each family (built from configs, nothing downloaded) and random prefixes, per dtype and batch:
+- AR (ours) against `model.generate(do_sample=False)` restricted to the 256 action ids by a logits processor (action
+  space "bins"), and against plain `generate` over the whole vocabulary (action space "vocab", OpenVLA's decoding);
+- Jacobi against AR, and early exit's passes against sigma.
+Differing tokens are counted, never hidden: in float64 every count must be 0 (tests/test_hf.py asserts it); in
+float32 / bfloat16 a 1-token and a k-token forward may argmax differently where two logits nearly tie (numerics).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from decoders import get_decoder
+from models.device import check_device
+
+from common.provenance import environment, footer
+
+FLOAT64 = {"float64": torch.float64}
+
+
+def restrict_to(ids_from: int, ids_to: int):
+    """A LogitsProcessor keeping only vocabulary ids ids_from..ids_to-1 (the action ids)."""
+    from transformers import LogitsProcessor
+
+    class OnlyActionIds(LogitsProcessor):
+        def __call__(self, input_ids, scores):
+            out = torch.full_like(scores, float("-inf"))
+            out[:, ids_from:ids_to] = scores[:, ids_from:ids_to]
+            return out
+    return OnlyActionIds()
+
+
+@torch.no_grad()
+def generate_tokens(model, prefix: dict, n: int) -> torch.Tensor:
+    """Greedy `generate` on the prefix embeddings, in the model's token space (bins, or ids for "vocab")."""
+    from transformers import LogitsProcessorList
+    x = model.embed_prefix(prefix)
+    procs = LogitsProcessorList([restrict_to(model.V - 256, model.V)] if model.action_space == "bins" else [])
+    ids = model.lm.generate(inputs_embeds=x, attention_mask=torch.ones(x.shape[:2], dtype=torch.long, device=x.device),
+                            max_new_tokens=n, min_new_tokens=n, do_sample=False, logits_processor=procs,
+                            eos_token_id=None, pad_token_id=0)
+    return model.V - 1 - ids if model.action_space == "bins" else ids
+
+
+def compare(model, prefixes: list[dict], sigmas=(1, 2, 3)) -> dict:
+    """Counts over `prefixes` (each a batch): tokens where AR differs from generate and Jacobi from AR, chunks with
+    any difference, the most Jacobi passes, and early-exit calls that ran more than sigma passes."""
+    n = model.tokens_per_chunk
+    c = dict(prefixes=0, tokens=0, ar_vs_generate=0, chunks_ar_vs_generate=0, jacobi_vs_ar=0, chunks_jacobi_vs_ar=0,
+             jacobi_max_passes=0, early_exit_over_sigma=0, non_action=0)
+    for i, pre in enumerate(prefixes):
+        ar, _, _ = get_decoder("ar").run(model, pre)
+        gen = generate_tokens(model, pre, n)
+        ja, _, _ = get_decoder("jacobi").run(model, pre, seed=i)
+        B = ar.tokens.shape[0]
+        c["prefixes"] += B
+        c["tokens"] += ar.tokens.numel()
+        c["ar_vs_generate"] += int((ar.tokens != gen).sum())
+        c["chunks_ar_vs_generate"] += int((ar.tokens != gen).any(1).sum())
+        c["jacobi_vs_ar"] += int((ja.tokens != ar.tokens).sum())
+        c["chunks_jacobi_vs_ar"] += int((ja.tokens != ar.tokens).any(1).sum())
+        c["jacobi_max_passes"] = max(c["jacobi_max_passes"], int(ja.forward_passes.max()))
+        c["non_action"] += model.to_bins(ar.tokens)[1]
+        for s in sigmas:
+            ee, _, _ = get_decoder("early_exit").run(model, pre, sigma=s, seed=i)
+            c["early_exit_over_sigma"] += int((ee.forward_passes > s).sum())
+    return c
+
+
+def random_prefixes(cfg, batch: int, count: int, seed: int, device="cpu") -> list[dict]:
+    from models.synthetic import random_prefix
+    return [{k: v.to(device) for k, v in random_prefix(cfg, batch, seed=seed + i).items()} for i in range(count)]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--families", default="llama,gpt2")
+    ap.add_argument("--dtypes", default="float64,float32", help="float64, float32, bfloat16, float16")
+    ap.add_argument("--batches", default="1,8")
+    ap.add_argument("--prefixes", type=int, default=120, help="prefix rows per family, dtype and batch size")
+    ap.add_argument("--action-spaces", default="bins,vocab")
+    ap.add_argument("--chunk", type=int, default=2)
+    ap.add_argument("--action-dim", type=int, default=4)
+    ap.add_argument("--size", default="tiny")
+    ap.add_argument("--weight-std", type=float, default=0.1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    from models.hf import ACTION_SPACES, FAMILIES, random_hf_model
+    try:
+        dtypes = {}
+        for d in a.dtypes.split(","):
+            dtypes[d] = FLOAT64[d] if d in FLOAT64 else check_device(a.device, d)[1]
+        device = check_device(a.device, "float32")[0]
+        for f in a.families.split(","):
+            if f not in FAMILIES:
+                raise ValueError(f"--families: unknown family {f!r}; valid: {', '.join(FAMILIES)}")
+        for s in a.action_spaces.split(","):
+            if s not in ACTION_SPACES:
+                raise ValueError(f"--action-spaces: unknown {s!r}; valid: {', '.join(ACTION_SPACES)}")
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    torch.set_num_threads(a.threads)
+    rows = []
+    t0 = time.perf_counter()
+    for fam in a.families.split(","):
+        for dname, dt in dtypes.items():
+            model = random_hf_model(fam, a.size, weight_std=a.weight_std, chunk=a.chunk, action_dim=a.action_dim)
+            model = model.to(device, dt)
+            for space in a.action_spaces.split(","):
+                model.action_space = space
+                for B in map(int, a.batches.split(",")):
+                    pre = random_prefixes(model.cfg, B, max(1, a.prefixes // B), seed=1000 * B, device=device)
+                    rows.append({"family": fam, "dtype": dname, "space": space, "batch": B, **compare(model, pre)})
+    print("| family | dtype | action space | batch | prefixes | tokens | AR != generate (tokens, chunks) | "
+          "Jacobi != AR (tokens, chunks) | Jacobi max passes | early exit > sigma | non-action ids |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['family']} | {r['dtype']} | {r['space']} | {r['batch']} | {r['prefixes']} | {r['tokens']} | "
+              f"{r['ar_vs_generate']} ({r['ar_vs_generate'] / r['tokens']:.2%}), {r['chunks_ar_vs_generate']} | "
+              f"{r['jacobi_vs_ar']} ({r['jacobi_vs_ar'] / r['tokens']:.2%}), {r['chunks_jacobi_vs_ar']} | "
+              f"{r['jacobi_max_passes']} | {r['early_exit_over_sigma']} | {r['non_action']} |")
+    n = a.chunk * a.action_dim
+    print(f"\nRandom-weight {a.size} LMs (weight std {a.weight_std}), n = {n} tokens per chunk, early exit sigma 1, 2, 3; "
+          f"{time.perf_counter() - t0:.0f} s. " + footer(environment(device=a.device)))
+
+
+if __name__ == "__main__":
+    main()

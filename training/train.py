@@ -1,0 +1,472 @@
+"""Behaviour cloning of the teacher with the AR loss:  python -m training.train --suite metaworld
+
+Deterministic for a seed and thread count. Writes the checkpoint (safetensors + config.json with tokenizer and
+normalisation statistics and the training record) and, every --save-every steps, a resumable training state.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from common.cli import Parser, Refused, command, int_at_least, number_in, refusing
+
+from models.checkpoint import save_checkpoint
+from models.prefix import IMAGE_KEYS, action_tokens, to_prefix
+from training.data import load_samples, object_stats, random_shift, render_record
+from models.device import add_device_args, check_device
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
+from models.transformer import ModelConfig, TokenModel
+
+# Per-suite defaults: what the policy perceives and the model size (small enough to train on 2 CPU cores).
+SUITE_DEFAULTS = {
+    "metaworld": dict(obs_keys=("state", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=12,
+                      steps=5000, batch=128, lr=1e-3, state_encoder="mlp"),
+    "libero_long": dict(obs_keys=("image", "proprio"), chunk=4, d_model=128, n_layers=4, n_heads=4, instr_len=16,
+                        steps=5000, batch=64, lr=5e-4),
+}
+# Second, documented configs (--config NAME): what changes from the suite's default, and where the checkpoint goes.
+# libero_long/state: object-state perception tokens instead of the camera (issue 4's fallback when camera-only
+# perception cannot reach 50% success within the CPU training budget); the camera config stays the default.
+SUITE_CONFIGS = {
+    # Object state + proprio, trained on the Markov expert's clean and DART demonstrations (README, "Reference
+    # figures"). The earlier generator expert hid its phase from the observation; the previous-action input
+    # (ModelConfig.prev_action, `--obs state,proprio,prev_action`) was tried against that and is kept as an option.
+    ("libero_long", "state"): dict(obs_keys=("state", "proprio"), state_encoder="mlp", steps=10000,
+                                   batch=128, lr=1e-3, out="teacher_state"),
+    # One perception token per object (env.object_rows: kind, pose, pose - hand, joint) instead of an MLP of the
+    # whole state vector: the README's next lever for the pick-and-place tasks, where the state teacher closes on
+    # the wrong object or in the air once off the demonstrations' states. Same budget as "state".
+    ("libero_long", "objects"): dict(obs_keys=("objects", "proprio"), steps=10000, batch=128, lr=1e-3,
+                                     out="teacher_objects"),
+}
+
+
+def git_rev() -> str:
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+ARCHS = ("ours", "llama", "qwen2", "gpt2")   # ours: models/transformer.py; the others: models/hf.py
+HF_OBS = ("state", "proprio")               # the perception the HF wrapper's projector takes
+
+
+def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
+               state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear", patch: int = 8):
+    a = samples["actions"]
+    if arch != "ours":
+        return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
+                                         dropout, arch), samples, obs_keys)
+    cfg = ModelConfig(action_dim=a.shape[-1], chunk=chunk, d_model=d_model, n_layers=n_layers, n_heads=n_heads,
+                      instr_len=instr_len, dropout=dropout, suite=suite.name, state_encoder=state_encoder,
+                      state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
+                      proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
+                      prev_action="prev_action" in obs_keys,
+                      object_slots=samples["objects"].shape[1] if "objects" in obs_keys else 0,
+                      object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
+                      image_size=samples["image"].shape[1] if "image" in obs_keys else 0,
+                      wrist_size=samples["wrist_image"].shape[1] if "wrist_image" in obs_keys else 0,
+                      image_encoder=image_encoder, patch=patch)
+    return _normalised(TokenModel(cfg), samples, obs_keys)
+
+
+def make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout, arch):
+    """A `transformers` LM of family `arch` from scratch, our teacher's size: the same width, depth and heads, and
+    a SwiGLU width of 2 d (3 matrices of d x 2d: the parameters of our 2 of d x 3d)."""
+    from models.hf import HFConfig, HFTokenModel
+    check_hf_obs(arch, obs_keys)
+    cfg = HFConfig(family=arch, action_dim=samples["actions"].shape[-1], chunk=chunk, instr_len=instr_len,
+                   state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
+                   proprio_dim=samples["proprio"].shape[1] if "proprio" in obs_keys else 0,
+                   d_model=d_model, n_layers=n_layers, n_heads=n_heads, ff_dim=2 * d_model, dropout=dropout,
+                   suite=suite.name)
+    return HFTokenModel(cfg, seed=None)          # initialised from the generator main() seeded with --seed
+
+
+def check_hf_obs(arch: str, obs_keys) -> None:
+    bad = sorted(set(obs_keys) - set(HF_OBS)) if arch != "ours" else []
+    if bad:
+        raise ValueError(f"--arch {arch} takes {' and '.join(HF_OBS)} perception, not {', '.join(bad)}; "
+                         f"valid: --obs state,proprio (or a subset)")
+
+
+def _normalised(model, samples, obs_keys):
+    with torch.no_grad():  # observation normalisation is part of the model (saved with the weights)
+        for k in ("state", "proprio"):
+            if k in obs_keys:
+                x = torch.as_tensor(samples[k], dtype=torch.float64)
+                getattr(model, f"{k}_mean").copy_(x.mean(0))
+                getattr(model, f"{k}_std").copy_(x.std(0).clamp_min(1e-3))
+        if "objects" in obs_keys:                    # over the occupied slots only (kind index > 0)
+            mean, std = object_stats(samples["objects"])
+            model.objects_mean.copy_(mean)
+            model.objects_std.copy_(std)
+    return model
+
+
+def split_demos(n_demos: int, val_share: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.permutation(n_demos)[: max(1, int(round(val_share * n_demos)))] if val_share > 0 else np.array([], int)
+
+
+@torch.no_grad()
+@torch.no_grad()
+def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512) -> dict:
+    model.eval()
+    loss = acc = 0.0
+    dev = next(model.parameters()).device
+    for s in range(0, len(idx), batch):
+        b = idx[s:s + batch]
+        t = tokens[b].to(dev)
+        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}, dev), t)
+        loss += F.cross_entropy(logits.float().flatten(0, 1), t.flatten(), reduction="sum").item()
+        acc += (logits.argmax(-1) == t).float().sum().item()
+    model.train()
+    n = len(idx) * tokens.shape[1]
+    return {"loss": loss / n, "token_acc": acc / n}
+
+
+@command
+def main(argv=None):
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", required=True)
+    ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
+    ap.add_argument("--out", help="checkpoint folder (default models/checkpoints/<suite>/teacher)")
+    ap.add_argument("--config", help="a documented second config of the suite (see SUITE_CONFIGS), e.g. state")
+    ap.add_argument("--steps", type=int_at_least(1))
+    ap.add_argument("--batch", type=int_at_least(1))
+    ap.add_argument("--lr", type=number_in(0, lo_open=True))
+    ap.add_argument("--d-model", type=int_at_least(1))
+    ap.add_argument("--layers", type=int_at_least(1))
+    ap.add_argument("--heads", type=int_at_least(1))
+    ap.add_argument("--obs", help="comma-separated perception keys, e.g. image,proprio or state,proprio; "
+                                  "prev_action (with proprio) adds the action executed before the chunk")
+    ap.add_argument("--prev-action-dropout", type=number_in(0, 1, hi_open=True),
+                    help="share of training samples whose prev_action input is zeroed (default 0)")
+    ap.add_argument("--state-encoder", choices=("chunk", "mlp"),
+                    help="state tokens: fixed slices of the state vector (chunk) or learned tokens from all of it (mlp)")
+    ap.add_argument("--image-encoder", choices=("linear", "conv"),
+                    help="camera tokens: a linear map of each patch (default) or a small CNN of the patch's stride")
+    ap.add_argument("--patch", type=int_at_least(1),
+                    help="camera patch side in pixels, one token per patch (default 8; 16 at 128 px gives 64 tokens "
+                         "per camera)")
+    ap.add_argument("--aug-shift", type=int_at_least(0),
+                    help="random-shift augmentation of training frames: pad by N pixels and crop back (default 0)")
+    ap.add_argument("--aux-objects", type=number_in(0, lo_open=True),
+                    help="weight of a training-only loss that predicts every object's pose (obs objects) from the "
+                         "image tokens (training/aux_objects.py; the shipped policy still sees pixels only)")
+    ap.add_argument("--perceive", help="a perception stage (models/perception.py) that fills the object rows from the "
+                                       "frames, frozen: the policy reads pixels, trained on the rows it will see")
+    ap.add_argument("--init", help="warm start: begin from this checkpoint's weights, action tokenizer and observation "
+                                   "normalisation (e.g. to continue on more demonstrations); the model config must match, "
+                                   "or the checkpoint has no cameras and this run adds them (--obs with image)")
+    ap.add_argument("--keep", type=number_in(0, lo_open=True),
+                    help="weight of a KL term that keeps the policy's action-token distribution near the --init "
+                         "checkpoint's (frozen) at every teacher-forced position: training on a few demonstrations "
+                         "then adds what it learns (e.g. new image tokens) without losing what --init learnt from others")
+    ap.add_argument("--val-share", type=number_in(0, 1, hi_open=True), default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int_at_least(0), default=0, help="torch threads (0 = torch default)")
+    ap.add_argument("--eval-every", type=int_at_least(1), default=500)
+    ap.add_argument("--save-every", type=int_at_least(0), default=500,
+                    help="every N steps write the checkpoint so far (record marks it partial) and the training state")
+    ap.add_argument("--resume", action="store_true", help="continue from the training state of an interrupted run")
+    ap.add_argument("--state", help="training-state file (default runs/train/<suite>_<out folder name>.pt)")
+    ap.add_argument("--arch", default="ours", help=f"the network: {' | '.join(ARCHS)} (ours: models/transformer.py; "
+                                                   "the others a `transformers` LM of that family, models/hf.py)")
+    add_device_args(ap, "training")
+    a = ap.parse_args(argv)
+    try:   # weights stay float32; bfloat16 / float16 run the forward under autocast (mixed precision)
+        device, amp_dtype = check_device(a.device, a.dtype)
+        if a.arch not in ARCHS:
+            raise ValueError(f"--arch {a.arch!r} is unknown; valid: {', '.join(ARCHS)}")
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+    from suites import get_suite
+    from training.checks import check_train
+    with refusing():
+        suite = get_suite(a.suite)
+    if a.suite not in SUITE_DEFAULTS:
+        raise SystemExit(f"no training defaults for suite {a.suite!r}; valid: {', '.join(SUITE_DEFAULTS)}")
+    d = dict(SUITE_DEFAULTS[a.suite])
+    default_out = "teacher"
+    if a.config:
+        if (a.suite, a.config) not in SUITE_CONFIGS:
+            valid = [c for s, c in SUITE_CONFIGS if s == a.suite]
+            raise SystemExit(f"no config {a.config!r} for suite {a.suite!r}; valid: {', '.join(valid) or 'none here: omit --config'}")
+        d.update(SUITE_CONFIGS[(a.suite, a.config)])
+        default_out = d.pop("out")
+    for k in ("steps", "batch", "lr"):
+        if getattr(a, k) is not None:
+            d[k] = getattr(a, k)
+    for k, ak in (("d_model", "d_model"), ("n_layers", "layers"), ("n_heads", "heads")):
+        if getattr(a, ak) is not None:
+            d[k] = getattr(a, ak)
+    if a.obs:
+        d["obs_keys"] = tuple(a.obs.split(","))
+    if a.state_encoder:
+        d["state_encoder"] = a.state_encoder
+    with refusing():
+        check_hf_obs(a.arch, d["obs_keys"])
+    for k in ("image_encoder", "patch", "aug_shift", "aux_objects"):   # in the record only when set: older states resume
+        if getattr(a, k) is not None:
+            if "image" not in d["obs_keys"]:
+                raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
+                              f"{','.join(d['obs_keys'])})", "--obs with image")
+            d[k] = getattr(a, k)
+    stage = None
+    if a.perceive:
+        if "objects" not in d["obs_keys"]:
+            raise Refused("--perceive fills the object rows, and this run reads none", "--obs with objects")
+        from models.perception import load_perception
+        with refusing("--perceive: "):
+            stage = load_perception(a.perceive)
+        d["perceive"] = str(a.perceive)
+    if a.keep is not None:
+        if not a.init:
+            raise Refused("--keep keeps the policy near the --init checkpoint, and this run has none", "--init CKPT")
+        d["keep"] = a.keep
+    if a.prev_action_dropout is not None:              # its range is checked when parsed
+        d["prev_action_dropout"] = a.prev_action_dropout
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files
+    out = Path(a.out or f"models/checkpoints/{a.suite}/{default_out}")
+    state_path = Path(a.state or f"runs/train/{a.suite}_{out.name}.pt")
+    check_train(a, d["obs_keys"], data_path, out, state_path)    # every path and option, before any work
+    torch.manual_seed(a.seed)
+
+    instr_tok = InstructionTokenizer(max_len=d["instr_len"])
+    aux = d.get("aux_objects")
+    # the probe's target is read from the demonstrations beside the model's own perception keys
+    load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
+    if stage is not None:      # its frames are loaded beside the model's keys, for the stage to read
+        load_keys += tuple(k for k in IMAGE_KEYS if k not in load_keys)
+    try:
+        data, n_demos = load_samples(data_path, d["chunk"], instr_tok, load_keys)
+    except KeyError as e:
+        raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
+                      "with --aux-objects)") from None
+    render = render_record(data_path) if set(IMAGE_KEYS) & set(load_keys) else None
+    val_demos = split_demos(n_demos, a.val_share, a.seed)
+    is_val = np.isin(data["demo"], val_demos)
+    train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
+    action_tok = ActionTokenizer.fit(data["actions"][train_idx].reshape(-1, data["actions"].shape[-1]),
+                                     binary_dims=suite.binary_action_dims)
+    if a.arch != "ours":
+        d["arch"] = a.arch          # in the hyper record: a resume with another --arch is refused
+    if a.dtype != "float32":
+        d["dtype"] = a.dtype        # mixed precision changes the result: part of the record too
+    try:
+        # the training split's statistics normalise the model's inputs; frames give only their size (no copy of them)
+        model = make_model(suite, {k: data[k][:1] if k in IMAGE_KEYS else data[k][train_idx] for k in data},
+                           d["obs_keys"], d["chunk"], d["d_model"],
+                           d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
+                           arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8))
+        if stage is not None:
+            from models.perception import with_perception
+            model = with_perception(model, stage, instr_tok)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    init_record = None
+    if a.init:
+        action_tok, init_record = warm_start(model, a.init, a.suite)
+    tokens = action_tokens(action_tok, data["actions"])
+    ref = None
+    if d.get("keep"):       # the --init policy as it was, frozen: the KL term's reference
+        from models.checkpoint import load_checkpoint
+        ref = load_checkpoint(a.init, suite=a.suite)[0].to(device).eval().requires_grad_(False)
+    probe = None
+    if aux:                 # made after the model, so the model's initial weights do not depend on it
+        from training.aux_objects import ObjectProbe
+        with refusing("--aux-objects: "):
+            probe = ObjectProbe.fit(d["d_model"], data["objects"][train_idx]).to(device).train()
+    # what the training state saves and the optimiser steps: the policy, and the probe when there is one
+    trained = nn.ModuleDict({"policy": model, "probe": probe}) if probe is not None else model
+    model.to(device).train()
+    opt = torch.optim.AdamW(trained.parameters(), lr=d["lr"], weight_decay=0.01)
+    # capped below 0.5 as in distill: at 1 or 2 steps 2 / steps leaves OneCycleLR an empty phase (division by zero)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"],
+                                                pct_start=min(0.45, max(0.05, 2.0 / d["steps"])))
+    g = torch.Generator().manual_seed(a.seed)
+    # float16 gradients underflow without loss scaling (CUDA); a disabled scaler is a no-op
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16 and device.type == "cuda")
+    print(f"{n_demos} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
+          f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
+          f"torch threads {torch.get_num_threads()}, arch {a.arch}, {a.device} {a.dtype}")
+    hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    if a.init:
+        hyper["init"] = str(a.init)
+    t0, history, start = time.time(), [], 0
+    if a.resume:
+        start, history, elapsed = load_train_state(state_path, trained, opt, sched, g, hyper, a.seed)
+        t0 -= elapsed
+        print(f"resumed from {state_path} at step {start}")
+
+    def record(partial: bool) -> dict:
+        return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)"
+                + (f" + {d['keep']:g} x KL(--init || policy)" if d.get("keep") else ""),
+                "data": str(data_path),
+                "n_demos": n_demos, "val_share": a.val_share, "val_demos": val_demos.tolist(), "seed": a.seed,
+                "git_rev": git_rev(),
+                "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
+                "hyper": hyper, "history": history,
+                **({"init_from": init_record} if init_record else {}),
+                **({"render": render} if render else {}),
+                **({"partial": f"step {history[-1]['step'] if history else 0} of {d['steps']}"} if partial else {})}
+
+    bar = tqdm(range(start, d["steps"]), desc=f"train {a.suite}", mininterval=2, initial=start, total=d["steps"])
+    for step in bar:
+        b = train_idx[torch.randint(len(train_idx), (d["batch"],), generator=g).numpy()]
+        batch = {k: data[k][b] for k in data if k not in ("task", "demo")}
+        if d.get("prev_action_dropout") and "prev_action" in batch:
+            # zero the previous action of some samples (zeros = "not known", as at an episode's start), so the
+            # policy cannot lean on it alone: without this it copies a near-zero previous action back into the
+            # episode-start action and stalls (measured on the LIBERO-Long-like object-state teacher)
+            drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
+            batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
+        if d.get("aug_shift"):
+            for k in IMAGE_KEYS:
+                if k in batch:
+                    batch[k] = random_shift(batch[k], d["aug_shift"], g)
+        tb = tokens[b].to(device)
+        pre = to_prefix(batch, device)
+        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
+            if probe is not None:
+                logits, perception = model.forward_train(pre, tb, hidden=True)
+                aux_loss = probe.loss(perception.float(), pre["objects"])
+            else:
+                logits = model.forward_train(pre, tb)
+        loss = F.cross_entropy(logits.float().flatten(0, 1), tb.flatten())
+        bc_loss = loss
+        if probe is not None:
+            loss = loss + aux * aux_loss
+        if ref is not None:
+            keep_kl = keep_divergence(ref, pre, tb, logits)
+            loss = loss + d["keep"] * keep_kl
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
+        torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
+        scaler.step(opt)
+        scaler.update()
+        sched.step()
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        if (step + 1) % a.eval_every == 0 or step + 1 == d["steps"]:
+            ev = evaluate(model, data, tokens, val_idx) if len(val_idx) else {}
+            history.append({"step": step + 1, "train_loss": bc_loss.item(),
+                            **({"aux_objects_loss": aux_loss.item()} if probe is not None else {}),
+                            **({"keep_kl": keep_kl.item()} if ref is not None else {}),
+                            **{f"val_{k}": v for k, v in ev.items()}, "wall_s": round(time.time() - t0, 1)})
+            tqdm.write(json.dumps(history[-1]))
+        if a.save_every and (step + 1) % a.save_every == 0 and step + 1 < d["steps"]:
+            save_checkpoint(out, model.eval(), action_tok, instr_tok, record(partial=True))
+            model.train()
+            save_train_state(state_path, step + 1, trained, opt, sched, g, hyper, a.seed, history, time.time() - t0)
+    rec = record(partial=False)
+    save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
+    print(f"saved {out} after {rec['train_wall_s']} s")
+    return 0
+
+
+def keep_divergence(ref, prefix: dict, tokens: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """Mean over positions of KL(ref || policy) of the action-token distributions, both teacher-forced on the
+    demonstration's tokens (--keep)."""
+    with torch.no_grad():
+        ref_logp = F.log_softmax(ref.forward_train(prefix, tokens).float(), -1)
+    logp = F.log_softmax(logits.float(), -1)
+    return (ref_logp.exp() * (ref_logp - logp)).sum(-1).mean()
+
+
+def warm_start(model, path, suite: str):
+    """Copy a checkpoint's weights and normalisation into `model` (built for this run's data); -> (its action
+    tokenizer, a short record of it). The tokenizer is kept so the weights keep meaning the same bins."""
+    from models.checkpoint import load_checkpoint
+    init, atok, _, cfg = load_checkpoint(path, suite=suite)
+    want, have = model.cfg.to_dict(), init.cfg.to_dict()
+    diff = {k: (have[k], want[k]) for k in want if want[k] != have[k]}
+    # the one change allowed: cameras added to a policy that had none (its image tokens join the prefix)
+    adds_cameras = bool(diff) and set(diff) <= set(CAMERA_FIELDS) and not (have["image_size"] or have["wrist_size"])
+    if diff and not adds_cameras:
+        raise SystemExit(f"--init {path}: its model config differs from this run's: "
+                         + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items())
+                         + "; valid: a checkpoint of this run's model config (flags and data as it was trained), "
+                         "or one without cameras when this run adds them")
+    if adds_cameras:
+        add_cameras(model, init)
+    else:
+        model.load_state_dict(init.state_dict())
+    rec = cfg.get("record", {})
+    return atok, {"path": str(path), "git_rev": rec.get("git_rev"), "data": rec.get("data"),
+                  "steps": rec["history"][-1]["step"] if rec.get("history") else None,
+                  "hyper": rec.get("hyper"), "partial": rec.get("partial"),
+                  **({"cameras_added": model.cfg.n_image_tokens} if adds_cameras else {}),
+                  **({"init_from": rec["init_from"]} if rec.get("init_from") else {})}   # the whole chain
+
+
+CAMERA_FIELDS = ("image_size", "wrist_size", "patch", "image_encoder")
+
+
+def add_cameras(model, init) -> None:
+    """`init`'s weights into `model`, which is `init` with image tokens added after its object tokens: every weight
+    is copied, the position embeddings after the new tokens move along with their positions, and the camera
+    encoders' output projections start at zero, so the image tokens enter as their positions alone and the
+    policy learns what to read from them."""
+    src, dst = init.state_dict(), model.state_dict()
+    at, n = init.cfg.perception.stop, model.cfg.n_image_tokens     # where the image tokens go, how many
+    for k, v in src.items():
+        if k == "pos_emb.weight":
+            dst[k][:at], dst[k][at + n:] = v[:at], v[at:]
+        else:
+            dst[k] = v
+    model.load_state_dict(dst)
+    stem_outputs = {"patch_in", "wrist_patch_in", "image_conv.proj", "wrist_conv.proj"}    # linear or conv stems
+    with torch.no_grad():
+        for name, module in model.named_modules():
+            if name in stem_outputs:
+                module.weight.zero_(), module.bias.zero_()
+
+
+def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):
+    """Everything needed to continue bit-for-bit: weights, optimiser, schedule, both RNG streams, history."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"step": step, "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "hyper": hyper, "seed": seed,
+                "history": history, "elapsed": elapsed}, tmp)
+    tmp.replace(path)                       # atomic: an interrupt never leaves a half-written state
+
+
+def load_train_state(path: Path, model, opt, sched, gen, hyper, seed):
+    from training.checks import resume_state
+    resume_state(path)
+    try:
+        st = torch.load(path, weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise SystemExit(f"--resume: training state {path} is unreadable ({e}); valid: a state torch.save wrote "
+                         "(delete this one to start over)")
+    if st["hyper"] != hyper or st["seed"] != seed:
+        raise SystemExit(f"--resume: {path} was written with other settings (hyper {st['hyper']}, seed {st['seed']}); "
+                         f"now hyper {hyper}, seed {seed}; valid: the settings of the interrupted run, or no --resume")
+    model.load_state_dict(st["model"])
+    opt.load_state_dict(st["opt"])
+    sched.load_state_dict(st["sched"])
+    gen.set_state(st["gen"])
+    torch.set_rng_state(st["torch_rng"])
+    return st["step"], st["history"], st["elapsed"]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
