@@ -2,6 +2,12 @@
 # Issue 27: a LIBERO-Long-like policy that sees only pixels (agent view + wrist camera at 128 px), proprioception and
 # the instruction, then every decoder and the visual-token methods on its image tokens. Every step resumes if
 # interrupted (collection, training, runs).
+# Live checkpoints: perception_pixels_v5, teacher_perceived_v5(_img), student_perceived_v5(_img) (V5=1). The earlier
+# stages' checkpoints are out of the tree (docs/reproduce.md, "Checkpoints removed from the tree"): teacher_pixels
+# (this script's default OUT), teacher_pixels_long, perception_pixels and its v2-v4, the composed and fine-tuned
+# policies of v1-v3. A stage that reads one needs it restored first: STAGE=perception with V3/V4/V5 (its --init is
+# the previous version), finetune, compose and images without V5, and eval and methods with the default OUT:
+#   git checkout abba21c -- models/checkpoints/libero_long/NAME     (e.g. NAME=perception_pixels_v4 for V5=1)
 #   STAGE=collect  scripted-expert demonstrations with both cameras: 30 clean and 20 DART per task, two processes on
 #                  disjoint task halves: 500 demonstrations, 51 min on a 2-core AMD EPYC (22 min on 2026-12-20 on a
 #                  machine of the same name; the first collection held
@@ -16,7 +22,7 @@
 #                  (about 70 min alone on that machine; 13.5 GB of frames in memory). A continuation from it:
 #                  INIT=models/checkpoints/libero_long/teacher_pixels LR=5e-4 OUT=models/checkpoints/libero_long/teacher_pixels_long
 #                  (a fresh one-cycle schedule at the lower peak; the object-pose probe starts again, see training/aux_objects.py)
-#   STAGE=perception  a perception stage on the same frames (models/perception.py): every object's pose from both
+#   STAGE=perception  a perception stage on the same frames (training/perception.py): every object's pose from both
 #                  cameras through stride-4 spatial-softmax keypoints, trained on the object rows alone (6,000 steps of
 #                  batch 64, every 2nd frame, about 55 min alone at two threads)
 #                  V2=1: on the 1,056 demonstrations of both collections (the 8 files of collect and more), 8,000
@@ -95,11 +101,11 @@ case $STAGE in
       --patch 16 --aug-shift 8 --aux-objects 1 --steps ${STEPS:-4000} --batch 64 --lr ${LR:-1e-3} --threads 2 \
       --val-share 0.05 --eval-every 500 --save-every 250 --out "$OUT" ${INIT:+--init "$INIT"} ${RESUME:+--resume} ;;
   perception)
-    python -m models.perception --data "$PDATA" --out $P ${PINIT:+--init $PINIT} $PFLAGS \
+    python -m training.perception --data "$PDATA" --out $P ${PINIT:+--init $PINIT} $PFLAGS \
       --steps ${STEPS:-$PSTEPS} --lr $PLR --batch 64 --every 2 --threads 2 --save-every 250 --resume ;;
   compose)
     for m in teacher student; do
-      python -m models.perception compose --teacher models/checkpoints/libero_long/$m \
+      python -m training.perception compose --teacher models/checkpoints/libero_long/$m \
         --perception $P --out models/checkpoints/libero_long/${m}_perceived$V
     done ;;
   finetune)

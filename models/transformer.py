@@ -26,6 +26,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from models.perception import ObjectPerception
+
 
 @dataclass
 class ModelConfig:
@@ -267,7 +269,6 @@ class TokenModel(nn.Module):
             self.register_buffer("objects_mean", torch.zeros(cfg.object_cols))
             self.register_buffer("objects_std", torch.ones(cfg.object_cols))
         if cfg.perceive:
-            from models.perception import ObjectPerception
             p = cfg.perceive
             if (cfg.object_slots, cfg.object_cols, cfg.proprio_dim) != (p["slots"], 12, 9):
                 raise ValueError(f"a perception stage fills {p['slots']} object rows of 12 numbers from 9 proprio "
@@ -278,7 +279,8 @@ class TokenModel(nn.Module):
                     raise ValueError(f"{key}_size {size}: the image tokens and the perception stage read the same "
                                      f"frames; valid: {p[f'{key}_size']}")
             self.perceive = ObjectPerception(p)
-            # the perception stage's tasks as this model's instruction tokens (models.perception.compose fills it)
+            # the perception stage's tasks as this model's instruction tokens (models.compose.with_perception
+            # fills it)
             self.register_buffer("perceive_instr", torch.zeros(len(p["instructions"]), cfg.instr_len,
                                                                 dtype=torch.long))
         if cfg.wrist_size and not cfg.image_size:

@@ -2,7 +2,7 @@
 every 5th frame of held-out demonstrations (the stage's record's val_demos) and, for comparison, of as many training
 demonstrations, per object kind and per quarter of the episode, in centimetres.
 
-    python -m experiments.probes.perception_error models/checkpoints/libero_long/perception_pixels [N_DEMOS] [OUT.md]
+    python -m experiments.probes.perception_error models/checkpoints/libero_long/perception_pixels_v5 [N_DEMOS] [OUT.md]
         [--heldout-of OTHER_STAGE] [--demos FILES] [--every N] [--median W]
 
 N_DEMOS (default 28: all held-out ones) per split; OUT.md gets the table too. With --heldout-of, the held-out
@@ -24,9 +24,10 @@ import h5py
 import numpy as np
 import torch
 
-from models.perception import load_perception, slot_errors_cm
-from suites.collect import load_demos
+from models.perception import load_perception
+from suites.demos import load_demos
 from suites.libero_long.tasks import KINDS, TASKS
+from training.perception import slot_errors_cm
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 ap.add_argument("folder")

@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from suites.base import DEFAULT_IMAGE_SIZE
+from suites.libero_long.camera import AGENTVIEW, camera_basis
 from suites.libero_long.predicates import evaluate
 from suites.libero_long.scene import LongHorizonScene
 from suites.libero_long.tasks import KINDS, MAX_ITEMS
@@ -45,20 +46,13 @@ def _close_renderers():
             pass
 
 
-# robosuite's agentview sees a 0.8 m table; this layout is 1.2 m wide, so aim a front camera over the workspace
-AGENTVIEW_POS, AGENTVIEW_LOOKAT, AGENTVIEW_FOVY = (0.42, 0.0, 1.40), (-0.1, 0.0, 0.82), 60.0
-
-
-def _aim_camera(m, cam, pos, lookat, fovy):
-    fwd = np.asarray(lookat, float) - np.asarray(pos, float)
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
+def _aim_camera(m, cam, camera: dict):
+    """Fix the model's camera `cam` where `camera` (pos, lookat, fovy) says, through camera.py's one basis."""
+    eye, (right, up, fwd), _ = camera_basis(camera)
     rot = np.stack([right, up, -fwd], axis=1)          # camera looks along its -z, y up
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, rot.flatten())
-    m.cam_pos[cam], m.cam_quat[cam], m.cam_fovy[cam] = pos, quat, fovy
+    m.cam_pos[cam], m.cam_quat[cam], m.cam_fovy[cam] = eye, quat, camera["fovy"]
     m.cam_mode[cam] = mujoco.mjtCamLight.mjCAMLIGHT_FIXED
     m.cam_bodyid[cam] = 0
 
@@ -134,7 +128,7 @@ class LiberoLongEnv(gym.Env):
         self._m, self._d = self.scene.sim.model._model, self.scene.sim.data._data
         self._paint_collision_geoms()
         if camera == "agentview":
-            _aim_camera(self._m, self._m.camera(camera).id, AGENTVIEW_POS, AGENTVIEW_LOOKAT, AGENTVIEW_FOVY)
+            _aim_camera(self._m, self._m.camera(camera).id, AGENTVIEW)
         self._renderer = None
         self._camera = camera
         self._vopt = mujoco.MjvOption()
@@ -277,8 +271,8 @@ class LiberoLongEnv(gym.Env):
         return {"image_size": self.image_size, "camera": self._camera,
                 "wrist_camera": WRIST_CAMERA if self.wrist else None,
                 "geom_groups": [g for g in range(len(self._vopt.geomgroup)) if self._vopt.geomgroup[g]],
-                "agentview": {"pos": AGENTVIEW_POS, "lookat": AGENTVIEW_LOOKAT, "fovy": AGENTVIEW_FOVY}
-                if self._camera == "agentview" else None, "renderer": f"mujoco {mujoco.__version__}"}
+                "agentview": dict(AGENTVIEW) if self._camera == "agentview" else None,
+                "renderer": f"mujoco {mujoco.__version__}"}
 
     def render_stats(self, reset: bool = False) -> dict:
         """Frames rendered (every camera) since the last reset of the counts and their median ms per frame."""

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("transformers")
+from conftest import importorskip_extra
+
+importorskip_extra("transformers")
 
 from bench.tools.hf_check import compare, generate_tokens, random_prefixes  # noqa: E402
 from decoders import get_decoder  # noqa: E402

@@ -348,7 +348,8 @@ def test_object_rows_regroup_the_state_per_object():
 
 def test_collect_without_images_records_low_dim_only(tmp_path):
     import h5py
-    from suites.collect import collect, load_demos
+    from suites.collect import collect
+    from suites.demos import load_demos
     name, out = "put_cube_in_drawer_and_close", tmp_path / "d.hdf5"
     summary = collect("libero_long", [name], 1, out, progress=False, images=False)
     assert summary[name]["successes"] == 1
@@ -395,7 +396,8 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     from training import train
     from models.checkpoint import load_checkpoint
     from suites import get_suite
-    from suites.collect import collect, load_demos
+    from suites.collect import collect
+    from suites.demos import load_demos
     name, out = "put_cube_in_drawer_and_close", tmp_path / "cam.hdf5"
     assert collect("libero_long", [name], 1, out, progress=False, image_size=32, wrist=True)[name]["successes"] == 1
     demo = load_demos(out)[0]["obs"]
@@ -428,18 +430,19 @@ def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
     cfg = json.loads((ck / "config.json").read_text())
     # the perception stage trains on the same file's frames and object rows, and reads them back as the suite's rows
     import torch
-    from models.perception import load_perception, main as perception_main
-    perception_main(["--data", str(out), "--out", str(tmp_path / "perc"), "--steps", "2", "--batch", "4",
-                     "--every", "8", "--val-share", "0", "--threads", "1", "--keypoints", "4", "--width", "8",
-                     "--hidden", "16", "--save-every", "0"])
+    from models.perception import load_perception
+    from training.perception import main as perception_main
+    assert perception_main(["--data", str(out), "--out", str(tmp_path / "perc"), "--steps", "2", "--batch", "4",
+                            "--every", "8", "--val-share", "0", "--threads", "1", "--keypoints", "4", "--width",
+                            "8", "--hidden", "16", "--save-every", "0"]) == 0
     perc = load_perception(tmp_path / "perc")
     assert perc.cfg["instructions"] == [load_demos(out)[0]["instruction"]] and perc.cfg["image_size"] == 32
     # --slot-maps from it: the agent camera its image-plane targets were projected through is the suite's aimed one
-    from suites.libero_long.env import AGENTVIEW_FOVY, AGENTVIEW_LOOKAT, AGENTVIEW_POS
-    perception_main(["--data", str(out), "--out", str(tmp_path / "slots"), "--steps", "2", "--batch", "4",
-                     "--every", "8", "--val-share", "0", "--threads", "1", "--keypoints", "4", "--width", "8",
-                     "--hidden", "16", "--save-every", "0", "--slot-maps", "--init", str(tmp_path / "perc"),
-                     "--lr-new", "1e-3"])
+    from suites.libero_long.camera import AGENTVIEW_FOVY, AGENTVIEW_LOOKAT, AGENTVIEW_POS
+    assert perception_main(["--data", str(out), "--out", str(tmp_path / "slots"), "--steps", "2", "--batch", "4",
+                            "--every", "8", "--val-share", "0", "--threads", "1", "--keypoints", "4", "--width",
+                            "8", "--hidden", "16", "--save-every", "0", "--slot-maps", "--init",
+                            str(tmp_path / "perc"), "--lr-new", "1e-3"]) == 0
     slots = load_perception(tmp_path / "slots")
     assert slots.cfg["agent_camera"] == {"pos": list(AGENTVIEW_POS), "lookat": list(AGENTVIEW_LOOKAT),
                                          "fovy": AGENTVIEW_FOVY}

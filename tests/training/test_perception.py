@@ -1,256 +1,179 @@
-"""The perception stage (models/perception.py): keypoints where the heat is, object rows built as the suite builds
-them, its errors, a save/load round trip, and that it learns where an object is from pixels."""
+"""Training the perception stage (training/perception.py) on a small demonstration file written here: the stage it
+saves reads the files' tasks and objects, --slot-maps takes the files' aimed camera, --init grows a stage, a killed
+run resumes, bad input is refused in one line before the frames load, `compose` writes a pixel policy, and
+distilling such a policy leaves its stage as it was."""
+import json
+import re
+
+import h5py
 import numpy as np
 import pytest
 import torch
 
-from models.perception import (ObjectPerception, SpatialSoftmax, init_from, load_perception, project_agent,
-                               save_perception)
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.compose import with_perception
+from models.perception import ObjectPerception, load_perception
+from models.synthetic import random_model
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
+from suites.libero_long.camera import AGENTVIEW
+import training.perception as tp
+from training.distill import collect_trajectories, load_trajectories, train_student
+
+INSTRUCTIONS = ["put the cube in", "open the drawer"]
+KINDS = [[3, 5, 0], [2, 0, 0]]
+SMALL = ["--steps", "4", "--batch", "4", "--threads", "1", "--keypoints", "4", "--width", "8", "--hidden", "16",
+         "--eval-every", "2", "--save-every", "0", "--val-share", "0.25"]
 
 
-def _cfg(size=32, slots=3):
-    return {"image_size": size, "wrist_size": size, "slots": slots, "keypoints": 4, "width": 8, "hidden": 32,
-            "instructions": ["put the cube in", "open the drawer"], "kinds": [[3, 5, 0], [2, 0, 0]],
-            "has_joint": [[0, 1, 0], [1, 0, 0]]}
+def frames_file(path, camera=AGENTVIEW, wrist=True, demos=4, steps=12, size=32, seed=0):
+    """Demonstrations as suites.collect --wrist writes them: frames, proprio, object rows, the render record."""
+    g = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["image_size"] = size
+        data.attrs["render"] = json.dumps({"agentview": camera, "image_size": size})
+        for i in range(demos):
+            d = data.create_group(f"demo_{i}")
+            d.attrs["task"], d.attrs["instruction"] = f"task{i % 2}", INSTRUCTIONS[i % 2]
+            d.create_dataset("actions", data=g.uniform(-1, 1, (steps, 7)).astype(np.float32))
+            obs = d.create_group("obs")
+            for k in ("image", "wrist_image")[:1 + wrist]:
+                obs.create_dataset(k, data=g.integers(0, 255, (steps, size, size, 3), dtype=np.uint8))
+            obs.create_dataset("proprio", data=g.normal(size=(steps, 9)).astype(np.float32))
+            rows = np.zeros((steps, 3, 13), np.float32)
+            rows[..., 0] = KINDS[i % 2]
+            rows[..., 1:3] = g.uniform(-0.3, 0.3, (steps, 3, 2))
+            rows[..., 3] = 0.83 + g.uniform(0, 0.05, (steps, 3))
+            rows[..., 4:8] = g.normal(size=(steps, 3, 4))
+            rows[..., 11] = g.uniform(0, 1, (steps, 3))
+            rows[:, 0, 12] = i % 2                            # the second task's first object has a joint
+            obs.create_dataset("objects", data=rows * (rows[..., :1] > 0))
+    return str(path)
 
 
-def test_spatial_softmax_finds_the_peak_and_splits_between_two():
-    ss = SpatialSoftmax(2, 8, 8)
-    with torch.no_grad():
-        ss.log_temp.fill_(5.0)                        # sharp: the expectation sits on the maximum
-    heat = torch.zeros(1, 2, 8, 8)
-    heat[0, 0, 2, 6] = 10.0                            # row 2, column 6
-    heat[0, 1, 4, 1] = heat[0, 1, 4, 2] = 10.0         # two equal peaks side by side: halfway, finer than a cell
-    kp = ss(heat)[0]
-    grid = torch.linspace(-1, 1, 8)
-    assert torch.allclose(kp[0], torch.stack([grid[6], grid[2]]), atol=1e-4)
-    assert torch.allclose(kp[1], torch.stack([(grid[1] + grid[2]) / 2, grid[4]]), atol=1e-4)
+@pytest.fixture
+def frames(tmp_path):
+    return frames_file(tmp_path / "frames.hdf5")
 
 
-def test_rows_are_the_suites_columns_and_bad_inputs_are_named():
-    torch.manual_seed(0)
-    m = ObjectPerception(_cfg()).eval()
-    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
-    proprio = torch.randn(2, 9)
-    rows = m.rows(img, img, proprio, torch.tensor([0, 1]))
-    assert rows.shape == (2, 3, 13)
-    assert rows[0, :, 0].tolist() == [3, 5, 0] and rows[1, :, 0].tolist() == [2, 0, 0]   # the task's kinds
-    assert (rows[0, 2] == 0).all() and (rows[1, 1:] == 0).all()                          # empty slots stay empty
-    assert torch.allclose(rows[0, :2, 8:11], rows[0, :2, 1:4] - proprio[0, :3])          # pos - eef
-    assert rows[0, 0, 11] == 0 and rows[0, 0, 12] == 0 and rows[0, 1, 12] == 1           # joint only where one is
-    assert m.task_index("open the drawer") == 1
-    with pytest.raises(ValueError, match="not one of the perception stage's tasks; valid"):
-        m.task_index("stack the cubes")
-    with pytest.raises(ValueError, match=r"expects \(32, 32, 3\) uint8"):
-        m.rows(img[:, :16], img, proprio, torch.tensor([0, 1]))
+def test_a_trained_stage_reads_the_files_tasks_and_records_how_it_was_made(tmp_path, frames, capsys):
+    assert tp.main(["--data", frames, "--out", str(tmp_path / "p"), *SMALL]) == 0
+    stage = load_perception(tmp_path / "p")
+    assert stage.cfg["instructions"] == INSTRUCTIONS and stage.cfg["kinds"] == KINDS
+    assert stage.cfg["has_joint"] == [[0, 0, 0], [1, 0, 0]] and "agent_camera" not in stage.cfg
+    rec = json.loads((tmp_path / "p" / "perception.json").read_text())["record"]
+    assert rec["render"][frames]["render"]["agentview"] == json.loads(json.dumps(AGENTVIEW))
+    assert rec["n_demos"] == 4 and len(rec["val_demos"]) == 1 and rec["train_frames"] == 18    # 3 demos x 6 frames
+    assert [h["step"] for h in rec["history"]] == [2, 4] and rec["history"][0]["val_pos_median_cm"] > 0
+    assert rec["git_rev"] and rec["init"] is None
+    data, instructions, n = tp.load_frames(frames, 2)
+    rows = stage.rows(*(torch.from_numpy(data[k][:3]) for k in ("image", "wrist_image", "proprio", "task")))
+    assert rows[:, :, 0].tolist() == [KINDS[0]] * 3                          # the task's own kinds
+    assert "saved" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("film", [False, True])
-def test_save_and_load_give_the_same_rows(tmp_path, film):
-    torch.manual_seed(1)
-    m = ObjectPerception(_cfg() | {"film": film}).eval()
-    with torch.no_grad():
-        m.pose_mean.fill_(0.3)
-        if film:                                  # task-conditioned maps: another task, other keypoints
-            m.agent.film.weight.normal_(0, 0.5)
-            img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
-            cond = m.task(torch.tensor([0, 1]))
-            kp = m.agent(img.expand(2, -1, -1, -1), cond)
-            assert not torch.allclose(kp[0], kp[1])
-    save_perception(tmp_path / "p", m, {"note": "test"})
-    back = load_perception(tmp_path / "p")
-    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
-    args = (img, img, torch.randn(1, 9), torch.tensor([0]))
-    assert torch.equal(m.rows(*args), back.rows(*args))
-    with pytest.raises(FileNotFoundError, match="perception.json missing"):
-        load_perception(tmp_path / "nothing")
+def test_slot_maps_take_the_files_camera_and_grow_from_an_init_stage(tmp_path, frames):
+    assert tp.main(["--data", frames, "--out", str(tmp_path / "p"), *SMALL]) == 0
+    grown = ["--data", frames, "--out", str(tmp_path / "s"), *SMALL, "--slot-maps", "--slot-head",
+             "--init", str(tmp_path / "p"), "--lr-new", "2e-3"]
+    assert tp.main(grown) == 0
+    stage = load_perception(tmp_path / "s")
+    assert stage.cfg["agent_camera"] == json.loads(json.dumps(AGENTVIEW)) and stage.slot_head is not None
+    assert json.loads((tmp_path / "s" / "perception.json").read_text())["record"]["init"] == str(tmp_path / "p")
 
 
-def test_init_from_a_plain_stage_adds_film_at_zero_and_refuses_other_tasks(tmp_path):
-    """--init: a FiLM stage started from a plain one reads the same rows until FiLM trains; other tasks are refused."""
-    torch.manual_seed(2)
-    plain = ObjectPerception(_cfg()).eval()
-    with torch.no_grad():
-        plain.pose_mean.fill_(0.2), plain.agent.net[0].weight.mul_(3)
-    save_perception(tmp_path / "p", plain, {"note": "test"})
-    filmed = ObjectPerception(_cfg() | {"film": True}).eval()
-    init_from(filmed, tmp_path / "p")
-    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
-    args = (img, img, torch.randn(2, 9), torch.tensor([0, 1]))
-    assert torch.equal(filmed.rows(*args), plain.rows(*args))
-    with torch.no_grad():
-        filmed.agent.film.weight.normal_(0, 0.5)
-    assert not torch.equal(filmed.rows(*args), plain.rows(*args))
-    other = ObjectPerception(_cfg() | {"instructions": ["put the cube in", "stack the cubes"]})
-    with pytest.raises(ValueError, match="instructions differ .* valid: a stage of the same tasks"):
-        init_from(other, tmp_path / "p")
+def test_a_killed_run_resumes_from_its_last_state(tmp_path, frames, monkeypatch, capsys):
+    """A kill right after the step-2 state is saved: --resume goes on from step 2, keeping that evaluation."""
+    save = tp.save_state
+
+    def save_then_die(*args):
+        save(*args)
+        raise KeyboardInterrupt
+    state = tmp_path / "state.pt"
+    argv = ["--data", frames, "--out", str(tmp_path / "p"), *SMALL, "--save-every", "2", "--state", str(state)]
+    monkeypatch.setattr(tp, "save_state", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        tp.main(argv)
+    assert torch.load(state, weights_only=False)["step"] == 2 and not (tmp_path / "p").exists()
+    assert not state.with_name(state.name + ".tmp").exists()
+    monkeypatch.setattr(tp, "save_state", save)
+    assert tp.main([*argv, "--resume"]) == 0
+    assert "resumed at step 2" in capsys.readouterr().out
+    history = json.loads((tmp_path / "p" / "perception.json").read_text())["record"]["history"]
+    assert [h["step"] for h in history] == [2, 4]
 
 
-def test_slot_maps_start_as_the_plain_stage_and_give_one_keypoint_per_slot(tmp_path):
-    """--slot-maps --init PLAIN: the head grows by zero columns, so the rows are the plain stage's until it trains;
-    the agent view gives one keypoint per slot of each sample's own task."""
-    torch.manual_seed(3)
-    plain = ObjectPerception(_cfg()).eval()
-    save_perception(tmp_path / "p", plain, {"note": "test"})
-    slotted = ObjectPerception(_cfg() | {"slot_maps": True}).eval()
-    init_from(slotted, tmp_path / "p")
-    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
-    args = (img, img, torch.randn(2, 9), torch.tensor([0, 1]))
-    assert torch.allclose(slotted.rows(*args), plain.rows(*args), atol=1e-5)
-    pose, xy = slotted(*args, slot_xy=True)
-    assert pose.shape == (2, 3, 8) and xy.shape == (2, 3, 2) and xy.abs().max() <= 1
-    with torch.no_grad():
-        slotted.agent.slot_softmax.log_temp.fill_(4.0)
-    heat = torch.zeros(2, 6, 8, 8)                   # (tasks x slots) maps: only map 4 (task 1, slot 1) has a peak
-    heat[:, 4, 0, 7] = 5.0                           # top right
-    slotted.agent.slot_maps[-1].register_forward_hook(lambda mod, inp, out: heat)
-    _, xy = slotted(*args, slot_xy=True)
-    assert torch.allclose(xy[1, 1], torch.tensor([1.0, -1.0]), atol=1e-3)
-    assert torch.allclose(xy[0], torch.zeros(3, 2), atol=1e-3)              # task 0 reads maps 0-2: flat, centre
+@pytest.mark.parametrize("extra, message", [
+    (["--slot-head"], "--slot-head corrects the slot keypoints.* — valid: --slot-head with --slot-maps"),
+    (["--lr-new", "1e-3"], "--lr-new is the lr of what --init's stage lacks.* — valid: --init STAGE"),
+    (["--width", "12"], "--width 12 — valid: a multiple of 8"),
+    (["--init", "nowhere"], "--init: nowhere/perception.json missing — valid: a folder `python -m "
+                            "training.perception` wrote"),
+    (["--data", "missing.hdf5"], "--data: demonstration file missing.hdf5 does not exist — valid:"),
+])
+def test_bad_input_is_refused_in_one_line_before_the_frames_load(tmp_path, frames, monkeypatch, capsys, extra,
+                                                                 message):
+    monkeypatch.setattr(tp, "load_frames", lambda *a: pytest.fail("loaded the frames before refusing"))
+    assert tp.main(["--data", frames, "--out", str(tmp_path / "p"), *SMALL, *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.match("error: " + message, err), err
+    assert not (tmp_path / "p").exists()
 
 
-def test_slot_head_starts_at_zero_and_reads_a_keypoint_back_onto_the_table(tmp_path):
-    """--slot-head --init SLOTTED: the rows are the slotted stage's until it trains; on_table inverts project_agent
-    for a point on the table plane."""
-    from models.perception import TABLE_Z
-    torch.manual_seed(4)
-    cam = {"pos": [0.42, 0.0, 1.4], "lookat": [-0.1, 0.0, 0.82], "fovy": 60.0}
-    slotted = ObjectPerception(_cfg() | {"slot_maps": True, "agent_camera": cam}).eval()
-    with torch.no_grad():
-        slotted.pose_mean[:2] = torch.tensor([-0.05, 0.02])
-        slotted.pose_std[:2] = 0.2
-    save_perception(tmp_path / "s", slotted, {"note": "test"})
-    headed = ObjectPerception(slotted.cfg | {"slot_head": True}).eval()
-    init_from(headed, tmp_path / "s")
-    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
-    args = (img, img, torch.randn(2, 9), torch.tensor([0, 1]))
-    assert torch.equal(headed.rows(*args), slotted.rows(*args))
-    with torch.no_grad():
-        headed.slot_head[-1].bias.fill_(0.1)
-    assert not torch.allclose(headed.rows(*args), slotted.rows(*args))
-    world = np.array([[-0.2, 0.3, TABLE_Z], [0.1, -0.25, TABLE_Z]])
-    xy = torch.from_numpy(project_agent(world, cam, 8))
-    back = headed.on_table(xy) * headed.pose_std[:2] + headed.pose_mean[:2]
-    assert torch.allclose(back, torch.from_numpy(world[:, :2]).float(), atol=1e-4)
-    with pytest.raises(ValueError, match="slot_head needs slot_maps"):
-        ObjectPerception(_cfg() | {"slot_head": True})
+def test_files_without_wrist_frames_or_with_two_cameras_or_other_tasks_are_refused(tmp_path, frames, capsys):
+    no_wrist = frames_file(tmp_path / "no_wrist.hdf5", wrist=False)
+    assert tp.main(["--data", no_wrist, "--out", str(tmp_path / "p"), *SMALL]) == 2
+    assert "no observation wrist_image" in capsys.readouterr().err
+    other = frames_file(tmp_path / "other_camera.hdf5", camera={**AGENTVIEW, "fovy": 45.0})
+    assert tp.main(["--data", f"{frames},{other}", "--out", str(tmp_path / "p"), *SMALL, "--slot-maps"]) == 2
+    assert "--slot-maps: the data files' agent cameras are" in capsys.readouterr().err
+    assert tp.main(["--data", frames, "--out", str(tmp_path / "p"), *SMALL]) == 0
+    with h5py.File(other, "a") as f:                       # the same sizes, other tasks
+        for i in range(4):
+            f["data"][f"demo_{i}"].attrs["instruction"] = "stack the cubes"
+    assert tp.main(["--data", other, "--out", str(tmp_path / "q"), *SMALL, "--init", str(tmp_path / "p")]) == 2
+    assert "instructions differ" in capsys.readouterr().err
 
 
-def test_project_agent_lands_where_mujoco_renders_the_point():
-    """project_agent against the renderer: a red ball seen through the camera _aim_camera aims (the suite's agent
-    view) is drawn where the projection puts its centre, within half a pixel, at three places."""
-    import mujoco
-    from suites.libero_long.env import AGENTVIEW_FOVY, AGENTVIEW_LOOKAT, AGENTVIEW_POS, _aim_camera
-    m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><camera name="c"/><body mocap="true"><geom '
-                                       'type="sphere" size="0.02" rgba="1 0 0 1"/></body></worldbody></mujoco>')
-    d = mujoco.MjData(m)
-    cam = {"pos": AGENTVIEW_POS, "lookat": AGENTVIEW_LOOKAT, "fovy": AGENTVIEW_FOVY}
-    _aim_camera(m, 0, AGENTVIEW_POS, AGENTVIEW_LOOKAT, AGENTVIEW_FOVY)
-    n = 96
-    r = mujoco.Renderer(m, n, n)
-    try:
-        for pos in ([-0.1, 0.0, 0.82], [0.05, 0.25, 0.85], [-0.3, -0.2, 0.9]):
-            d.mocap_pos[0] = pos
-            mujoco.mj_forward(m, d)
-            r.update_scene(d, camera="c")
-            img = r.render().astype(int)
-            ys, xs = np.nonzero(img[..., 0] > img[..., 1] + 40)
-            g = project_agent(np.array(pos), cam, n)                # grid units over n cells = pixels
-            assert np.allclose((g + 1) * (n - 1) / 2, [xs.mean(), ys.mean()], atol=0.5), pos
-    finally:
-        r.close()
-    assert np.isinf(project_agent(np.array([1.0, 0.0, 1.5]), cam, n)).all()      # behind the camera
+def test_slot_errors_count_occupied_slots_in_centimetres():
+    true = np.zeros((1, 3, 13))
+    true[0, :2, 0] = 1
+    rows = true.copy()
+    rows[0, 0, 1:4] += [0.03, 0.04, 0]                      # 5 cm off
+    rows[0, 2, 1:4] = 9                                     # an empty slot: not counted
+    assert np.allclose(tp.slot_errors_cm(rows, true), [5.0, 0.0])
 
 
-@pytest.mark.parametrize("film", [False, True])
-def test_it_learns_where_a_square_is_from_the_pixels(film):
-    """A red 4 x 4 square at a random place on a grey frame; the stage must read its position (slot 0's x, y)."""
-    torch.manual_seed(0)
-    g = np.random.default_rng(0)
-    m = ObjectPerception(_cfg(slots=1) | {"kinds": [[1], [1]], "has_joint": [[0], [0]], "film": film})
-
-    def batch(n):
-        img = np.full((n, 32, 32, 3), 128, np.uint8)
-        xy = g.integers(2, 26, (n, 2))
-        for i, (x, y) in enumerate(xy):
-            img[i, y:y + 4, x:x + 4] = (255, 0, 0)
-        target = torch.zeros(n, 1, 8)
-        target[:, 0, :2] = torch.from_numpy((xy - 14) / 7.0).float()
-        return torch.from_numpy(img), target
-
-    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
-    test_img, test_t = batch(64)
-    args = (torch.zeros(64, 9), torch.zeros(64, dtype=torch.long))
-
-    def err():
-        with torch.no_grad():
-            return (m(test_img, test_img, *args)[:, 0, :2] - test_t[:, 0, :2]).abs().mean().item()
-    first = err()
-    for _ in range(150):
-        img, t = batch(32)
-        loss = (m(img, img, torch.zeros(32, 9), torch.zeros(32, dtype=torch.long))[:, 0, :2] - t[:, 0, :2]).pow(2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert err() < 0.25 * first                       # in pixels: from ~5 (chance) to about one
-
-
-def test_composed_teacher_reads_the_rows_the_stage_perceives(tmp_path):
-    """compose(): the object-token teacher with the stage inside; its logits are the teacher's on the perceived rows,
-    Jacobi stays exact on it, and a policy of it asks the runner for frames, not object rows."""
-    import h5py
-    from bench.execution.policy import TokenPolicy
-    from decoders import get_decoder
-    from models.checkpoint import load_checkpoint, save_checkpoint
-    from models.perception import compose
-    from models.synthetic import random_model
-    from models.tokenizers import ActionTokenizer, InstructionTokenizer
-    teacher = random_model("tiny", weight_std=0.3, state_dim=0, object_slots=3, object_cols=12, proprio_dim=9)
+def _object_teacher(tmp_path):
     atok, itok = ActionTokenizer(np.full(7, -1.0), np.full(7, 1.0)), InstructionTokenizer(max_len=16)
-    save_checkpoint(tmp_path / "teacher", teacher, atok, itok, {"data": "x.hdf5"})
-    with h5py.File(tmp_path / "frames.hdf5", "w") as f:            # what the stage's record names as its data
-        f.create_group("data").attrs["image_size"] = 32
-    torch.manual_seed(2)
-    stage = ObjectPerception(_cfg()).eval()
-    save_perception(tmp_path / "perc", stage, {"data": str(tmp_path / "frames.hdf5")})
-    save_checkpoint(tmp_path / "plain", random_model("tiny", state_dim=0, proprio_dim=9), atok, itok, {})
-    with pytest.raises(ValueError, match="reads no object rows"):
-        compose(tmp_path / "plain", tmp_path / "perc", tmp_path / "bad")
-    compose(tmp_path / "teacher", tmp_path / "perc", tmp_path / "composed")
-    model, _, itok2, cfg = load_checkpoint(tmp_path / "composed")
-    assert model.cfg.frames == {"image": 32, "wrist_image": 32} and cfg["record"]["kind"] == "composed"
-    assert cfg["record"]["render"][str(tmp_path / "frames.hdf5")]["image_size"] == 32
-    img = torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8)
-    instr = torch.as_tensor(np.stack([itok2.encode("open the drawer"), itok2.encode("put the cube in")]))
-    pre = {"instruction": instr, "image": img, "wrist_image": img.flip(1), "proprio": torch.randn(2, 9)}
-    rows = stage.rows(pre["image"], pre["wrist_image"], pre["proprio"], torch.tensor([1, 0]))
-    with torch.no_grad():
-        want, _ = teacher.prefill({"instruction": instr, "objects": rows, "proprio": pre["proprio"]})
-        got, _ = model.prefill(pre)
-    assert torch.allclose(got, want, atol=1e-5)
-    (a, _, _), (b, _, _) = get_decoder("ar").run(model, pre), get_decoder("jacobi").run(model, pre)
-    assert torch.equal(a.tokens, b.tokens)
-    with pytest.raises(ValueError, match="not one of the perception stage's tasks"):
-        model.prefill({**pre, "instruction": torch.as_tensor(np.stack([itok2.encode("stack cubes")] * 2))})
-    policy = TokenPolicy(model, atok, itok2, "ar")
-    assert policy.keys == ["proprio", "image", "wrist_image"] and policy.env_kwargs == {"image_size": 32, "wrist": True}
+    teacher = random_model("tiny", weight_std=0.3, state_dim=0, object_slots=3, object_cols=12, proprio_dim=9)
+    return teacher, atok, itok, save_checkpoint(tmp_path / "teacher", teacher, atok, itok, {"kind": "teacher"})
+
+
+def test_compose_writes_a_policy_that_reads_pixels_and_refuses_one_without_object_rows(tmp_path, frames, capsys):
+    assert tp.main(["--data", frames, "--out", str(tmp_path / "p"), *SMALL]) == 0
+    teacher, atok, itok, path = _object_teacher(tmp_path)
+    assert tp.main(["compose", "--teacher", str(path), "--perception", str(tmp_path / "p"),
+                    "--out", str(tmp_path / "c")]) == 0
+    model, _, _, cfg = load_checkpoint(tmp_path / "c")
+    assert model.cfg.frames == {"image": 32, "wrist_image": 32} and cfg["record"]["render"][frames]["image_size"] == 32
+    plain = save_checkpoint(tmp_path / "plain", random_model("tiny", state_dim=0, proprio_dim=9), atok, itok, {})
+    assert tp.main(["compose", "--teacher", str(plain), "--perception", str(tmp_path / "p"),
+                    "--out", str(tmp_path / "bad")]) == 2
+    assert "reads no object rows" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
 def test_distilling_a_composed_teacher_keeps_its_perception_stage(tmp_path):
     """training.distill on a pixel policy (a teacher with the stage inside): the student learns, the stage it reads
     the frames with stays the teacher's, weight for weight (its rows carry no gradient, so nothing trains it)."""
-    from models.checkpoint import load_checkpoint, save_checkpoint
-    from training.distill import collect_trajectories, load_trajectories, train_student
-    from models.perception import with_perception
-    from models.synthetic import random_model
-    from models.tokenizers import ActionTokenizer, InstructionTokenizer
-    plain = random_model("tiny", weight_std=0.3, state_dim=0, object_slots=3, object_cols=12, proprio_dim=9)
-    atok, itok = ActionTokenizer(np.full(7, -1.0), np.full(7, 1.0)), InstructionTokenizer(max_len=16)
+    plain, atok, itok, _ = _object_teacher(tmp_path)
     torch.manual_seed(2)
-    teacher = with_perception(plain, ObjectPerception(_cfg()).eval(), itok).eval()
-    path = save_checkpoint(tmp_path / "teacher", teacher, atok, itok, {"hyper": {"obs_keys": ["proprio", "image"]}})
+    cfg = {"image_size": 32, "wrist_size": 32, "slots": 3, "keypoints": 4, "width": 8, "hidden": 32,
+           "instructions": INSTRUCTIONS, "kinds": KINDS, "has_joint": [[0, 1, 0], [1, 0, 0]]}
+    teacher = with_perception(plain, ObjectPerception(cfg).eval(), itok).eval()
+    path = save_checkpoint(tmp_path / "composed", teacher, atok, itok, {"hyper": {"obs_keys": ["proprio", "image"]}})
     n, g = 24, np.random.default_rng(0)
-    data = {"instruction": np.stack([itok.encode(_cfg()["instructions"][i % 2]) for i in range(n)]),
+    data = {"instruction": np.stack([itok.encode(INSTRUCTIONS[i % 2]) for i in range(n)]),
             "image": g.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
             "wrist_image": g.integers(0, 255, (n, 32, 32, 3), dtype=np.uint8),
             "proprio": g.normal(size=(n, 9)).astype(np.float32),
