@@ -12,9 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from decoders import REGISTRY, get_decoder
-from models.checkpoint import shipped_path, suite_names
+from models.checkpoint import SHIPPED, checkpoint_path, shipped_path, suite_names
 
-CHECKPOINTS = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
 ALIASES = {"consistency": ("jacobi", {}, "student"), "ceed": ("early_exit", {"sigma": 16}, "student")}
 
 
@@ -42,14 +41,6 @@ class Method:
         return dict(self.options)
 
 
-def checkpoint_path(suite: str, model: str) -> Path:
-    """teacher, student, another checkpoint shipped for the suite (e.g. student_seed; a former name too), or a folder."""
-    shipped = shipped_path(suite, model)
-    if shipped is not None:
-        return shipped
-    return CHECKPOINTS / suite / model if model in ("teacher", "student") else Path(model)
-
-
 def default_sigma(suite: str) -> int:
     """`ceed`'s exit point: the suite's measured choice (models/checkpoints/<suite>/names.json), else the seed's 16."""
     return int(suite_names(suite).get("ceed_sigma", 16))
@@ -59,7 +50,7 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
     """-> (suite, name, one line from its training record) for every checkpoint under models/checkpoints, so that
     `--list` shows which named students exist and how each was made."""
     rows = []
-    for ck in sorted(CHECKPOINTS.glob("*/*/config.json")):
+    for ck in sorted(SHIPPED.glob("*/*/config.json")):
         rec = json.loads(ck.read_text()).get("record", {})
         kind = rec.get("kind", "?")
         words = [kind]
@@ -70,7 +61,7 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
                          + (f", a transformers {hyper['arch']} LM" if hyper.get("arch") else "")
                          + (f", its objects read from pixels by {Path(hyper['perceive']).name}"
                             if hyper.get("perceive") else ""))
-        elif kind == "composed":            # models.perception compose
+        elif kind == "composed":            # models.compose (python -m training.perception compose)
             words.append(f"{Path(rec.get('policy', {}).get('path', '?')).name} with the perception stage "
                          f"{Path(rec.get('perception', {}).get('path', '?')).name} inside: reads pixels, not objects")
         elif kind == "student":
@@ -105,9 +96,7 @@ def student_teacher(suite: str, name: str = "student") -> str:
     if p.parent.name != suite:
         return str(p)
     shipped = shipped_path(suite, p.name)                   # a former name resolves too
-    if shipped is not None:
-        return shipped.name
-    return p.name if (CHECKPOINTS / suite / p.name).is_dir() else str(p)
+    return shipped.name if shipped is not None else str(p)
 
 
 def make_method(suite: str, decoder: str, options: dict | None = None, model: str | None = None) -> Method:
@@ -164,13 +153,17 @@ def parse_method(suite: str, spec: str) -> Method:
 
 
 def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
-    """bench: the comparison table (with a student: every exit point on teacher and student, the seed's Table 7);
+    """bench: the comparison table (with a student: every exit point on teacher and student, the seed's Table 7; with
+    the student trained for one_forward's fused pass, its row too: the README's headline methods are all in it);
     table7: only the exit-point grid. `teacher` swaps the teacher rows' model (bench: default `teacher`; table7:
     default the one the shipped student was distilled from). The student rows are added only beside the teacher the
     student was distilled from, so that every student row has its own teacher's AR row to compare with."""
     if name == "bench":
         teacher = teacher or "teacher"
-        ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", model=teacher)]
+        # the README's headline rows are all here: ar, jacobi(init=prev) (the best exact decoder), ceed(sigma=1) and
+        # one_forward(sigma=1)@student_fused, so `make bench` reproduces that table on the user's machine
+        ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", model=teacher),
+              make_method(suite, "jacobi", {"init": "prev"}, teacher)]
         # sigma 2 and 1 on the teacher too: the Table 7 grid stays complete beside CEED's 2 and 1 (our chunks
         # converge in <= 7 passes, so only exit points below 4 bind)
         ms += [make_method(suite, "early_exit", {"sigma": s}, teacher) for s in (16, 12, 8, 4, 2, 1)]
@@ -178,6 +171,8 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
         if has_student(suite) and teacher == student_teacher(suite):   # the student rows double as Table 7
             ms += [make_method(suite, "consistency")] + [make_method(suite, "ceed", {"sigma": s})
                                                          for s in (16, 12, 8, 4, 2, 1)]
+        if has_student(suite, "student_fused") and teacher == student_teacher(suite, "student_fused"):
+            ms.append(make_method(suite, "one_forward", {"sigma": 1}, "student_fused"))
         return ms
     if name == "table7":
         if not has_student(suite):

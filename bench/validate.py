@@ -1,7 +1,8 @@
 """What bench.run checks in the driver before it writes anything (DESIGN.md, "Execution"): the suite, tasks and
 episode range; flags that would be silently ignored; the run folder and --resume; and every method against its own
 model: each checkpoint is loaded once here, each decoder's options resolved against it, the execution horizon
-checked against its chunk. Workers then load the folders validated here. A refusal is `common.cli.Refused`.
+checked against its chunk. Workers then load the folders validated here, each with the sha256 hashed here (a
+changed one stops the run; `--resume` refuses it). A refusal is `common.cli.Refused`.
 """
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ from pathlib import Path
 
 from decoders import get_decoder
 from common.cli import Refused, output_path, refusal, refusing
+from common.files import folder_sha256
 
-from bench.methods import CHECKPOINTS, checkpoint_path
+from models.checkpoint import SHIPPED, checkpoint_path
 from bench.execution.policy import check_execute
 
 DECODER_FLAGS = (("sigma", "--sigma"), ("init", "--init"), ("fastv_k", "--fastv-k"), ("fastv_ratio", "--fastv-ratio"))
@@ -114,7 +116,7 @@ def check_models(suite, methods, execute: int | None) -> dict[str, str]:
             continue
         path = checkpoint_path(suite.name, m.model)
         if not path.is_dir():
-            shipped = sorted(p.parent.name for p in (CHECKPOINTS / suite.name).glob("*/config.json"))
+            shipped = sorted(p.parent.name for p in (SHIPPED / suite.name).glob("*/config.json"))
             raise Refused(f"method {m.label}: model {m.model!r} is neither a checkpoint shipped for suite "
                           f"{suite.name!r} nor a folder", f"{', '.join(shipped)}, or a checkpoint folder")
         key = path.resolve()
@@ -128,6 +130,30 @@ def check_models(suite, methods, execute: int | None) -> dict[str, str]:
                 check_execute(execute, model.cfg.chunk, m.label)
         folders[m.label] = str(key)
     return folders
+
+
+def checkpoint_hashes(folders: dict[str, str]) -> dict[str, str]:
+    """{method label: checkpoint folder} -> {method label: the folder's sha256}, each folder hashed once (meta.json
+    records them; workers and --resume compare against them)."""
+    by_folder: dict[str, str] = {}
+    for folder in folders.values():
+        if folder not in by_folder:
+            by_folder[folder] = folder_sha256(folder)
+    return {label: by_folder[folder] for label, folder in folders.items()}
+
+
+def check_checkpoints_unchanged(out: Path, folders: dict[str, str], hashes: dict[str, str]) -> None:
+    """--resume: every method's checkpoint is the one the run started with (a run recorded before hashes were kept
+    has nothing to compare and passes)."""
+    try:
+        then = json.loads((out / "meta.json").read_text()).get("checkpoint_sha256") or {}
+    except (OSError, ValueError):
+        return                      # no meta.json, or check_run_folder has refused an unreadable one already
+    for label, now in hashes.items():
+        if then.get(label) not in (None, now):
+            raise Refused(f"--resume: the checkpoint of method {label} ({folders[label]}) changed on disk since the "
+                          f"run in {out} started (sha256 {then[label][:12]} then, {now[:12]} now)",
+                          "the checkpoint the run started with, or another --out")
 
 
 def resolve_on(model, decoder: str, opts: dict, who: str, model_name: str = "") -> dict:

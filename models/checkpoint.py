@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from common.paths import ROOT
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from models.transformer import ModelConfig, TokenModel
 
@@ -117,3 +118,24 @@ def shipped_path(suite: str, name: str) -> Path | None:
         return None
     p = SHIPPED / suite / suite_names(suite).get("aliases", {}).get(name, name)
     return p if p.is_dir() else None
+
+
+def checkpoint_path(suite: str, name: str) -> Path:
+    """The folder a model name stands for, the one resolver of every command: the checkpoint shipped for `suite`
+    under `name` or a former name (teacher, student, student_seed, ...), else the folder given. A bare name that is
+    neither is where it would be shipped (models/checkpoints/<suite>/NAME), so a refusal names the place looked at."""
+    shipped = shipped_path(suite, name)
+    if shipped is not None:
+        return shipped
+    bare = bool(name) and "/" not in name and not Path(name).is_dir()
+    return SHIPPED / suite / name if bare else Path(name)
+
+
+def recorded_path(path) -> str:
+    """How a training record names a checkpoint folder: a shipped one as models/checkpoints/<suite>/NAME, the same
+    on every clone (records name their teacher and --init this way), any other as given."""
+    p = Path(path)
+    try:
+        return str(SHIPPED.relative_to(ROOT) / p.resolve().relative_to(SHIPPED))
+    except ValueError:
+        return str(p)

@@ -33,7 +33,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-N_BINS = 256
+from models.tokenizers import N_BINS     # the action bins: the tokenizer's, the last N_BINS ids of the vocabulary
+
 FAMILIES = ("llama", "qwen2", "gpt2")
 ACTION_SPACES = ("bins", "vocab")
 ATTN = ("sdpa", "eager")

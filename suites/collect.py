@@ -2,18 +2,7 @@
 
     python -m suites.collect --suite metaworld --demos 50 [--tasks a,b] [--out data/metaworld_demos.hdf5]
 
-Layout (robomimic/LIBERO conventions, readable by their loaders):
-    data/                         attrs: total (transitions), env_args (JSON), suite, post_success_steps
-    data/demo_<i>/obs/<key>       (T, ...) one entry per observation key the env returns (state, proprio, eef_pos,
-                                  image when present); obs[t] is the observation the action at t was taken from
-    data/demo_<i>/actions         (T, action_dim) float32, exactly what was sent to env.step
-    data/demo_<i>/rewards, dones  (T,) float32 / uint8 (dones[-1] = 1)
-                                  attrs: task, instruction, seed, episode, success, num_samples, success_step,
-                                  complete (written last: a demo without it was interrupted and is discarded)
-    mask/<task>                   demo names per task (robomimic "filter keys")
-    collect_stats                 JSON string: per-task progress (kept outside data/, whose keys robomimic's
-                                  loader expects to be demos only)
-    file attrs                    suite, env_info (JSON), date, date_modified
+The file's layout (robomimic/LIBERO conventions) is suites/demos.py's; this module runs the expert and fills it.
 Next to it, <out stem>.expert.json: per-task attempts, successes, rate, mean steps of successful episodes.
 
 Episodes are seeded from the DEMO split (suite.seed(task, "demo", episode)), so no demo layout is ever evaluated.
@@ -24,10 +13,10 @@ Resumable: per-task progress is stored in the file after every episode; rerunnin
 """
 from __future__ import annotations
 
-import datetime as _dt
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -35,25 +24,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import h5py
 import numpy as np
+from tqdm import tqdm
 
+from common.cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
 from suites import get_suite
 from suites.base import DEFAULT_IMAGE_SIZE
-from common.cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
+from suites.demos import check_resumable, demo_names, finalize, open_output, read_stats, write_demo, write_stats
 
 
 def stats_path(out_path: str | os.PathLike) -> Path:
     return Path(out_path).with_suffix(".expert.json")
-
-
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-    out = {}
-    for pkg in ("metaworld", "mujoco", "robosuite", "libero", "gymnasium", "numpy", "h5py"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            pass
-    return out
 
 
 def _run_episode(env, expert, seed: int, max_steps: int, post_success_steps: int, noise=None):
@@ -82,129 +62,6 @@ def _run_episode(env, expert, seed: int, max_steps: int, post_success_steps: int
         if terminated or truncated:
             break
     return success_step is not None, success_step, obs_l, act_l, rew_l
-
-
-def write_demo(data: h5py.Group, name: str, obs_l, act_l, rew_l, attrs: dict) -> int:
-    g = data.create_group(name)
-    og = g.create_group("obs")
-    for key in obs_l[0]:
-        arr = np.stack([np.asarray(o[key]) for o in obs_l])
-        # images dominate the file size; low-dim arrays are tiny and faster uncompressed
-        kw = {"compression": "gzip", "compression_opts": 4} if arr.dtype == np.uint8 and arr.ndim >= 3 else {}
-        og.create_dataset(key, data=arr, **kw)
-    g.create_dataset("actions", data=np.stack(act_l).astype(np.float32))
-    g.create_dataset("rewards", data=np.asarray(rew_l, dtype=np.float32))
-    dones = np.zeros(len(act_l), dtype=np.uint8)
-    dones[-1] = 1
-    g.create_dataset("dones", data=dones)
-    for k, v in attrs.items():
-        g.attrs[k] = v
-    g.attrs["num_samples"] = len(act_l)
-    g.attrs["complete"] = True            # last: marks the demo as fully written
-    return len(act_l)
-
-
-def demo_names(data: h5py.Group) -> list[str]:
-    names = [k for k in data.keys() if k.startswith("demo_")]
-    return sorted(names, key=lambda k: int(k.split("_", 1)[1]) if k.split("_", 1)[1].isdigit() else 1 << 62)
-
-
-def _read_stats(f: h5py.File) -> dict:
-    return json.loads(f["collect_stats"][()].tobytes().decode()) if "collect_stats" in f else {}
-
-
-def _write_stats(f: h5py.File, stats: dict) -> None:
-    # A resizable byte dataset rewritten in place: deleting and recreating an object every episode would leak
-    # file space (HDF5 does not reclaim it across sessions).
-    b = np.frombuffer(json.dumps(stats).encode(), dtype=np.uint8)
-    if "collect_stats" not in f:
-        f.create_dataset("collect_stats", shape=(0,), maxshape=(None,), dtype=np.uint8, chunks=(4096,))
-    ds = f["collect_stats"]
-    ds.resize((len(b),))
-    ds[:] = b
-
-
-def check_resumable(out: Path, suite, post_success_steps: int, noise=None, images: bool = True,
-                    image_size: int | None = None, wrist: bool = False) -> None:
-    """An existing output file is resumed only if it is a collection of this suite made the same way; read-only,
-    so a refusal leaves it as it was."""
-    if not h5py.is_hdf5(out):
-        raise ValueError(f"{out} exists and is not an HDF5 file; valid: a collection to resume, --overwrite, or "
-                         "another --out")
-    with h5py.File(out, "r") as f:
-        if f.attrs.get("suite") != suite.name or "data" not in f:
-            raise ValueError(f"{out} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}; "
-                             f"valid: another --out or --overwrite")
-        data = f["data"]
-        old = int(data.attrs.get("post_success_steps", post_success_steps))
-        if old != post_success_steps:
-            raise ValueError(f"{out} was collected with post_success_steps={old}; valid: the same value to resume, "
-                             f"or --overwrite")
-        old_noise = json.loads(data.attrs.get("action_noise", "null"))
-        if old_noise != (None if noise is None else list(noise)):
-            raise ValueError(f"{out} was collected with action noise {old_noise}; valid: the same --noise to resume, "
-                             f"or another --out")
-        old_images = bool(data.attrs.get("images", True))
-        if old_images != images:
-            raise ValueError(f"{out} was collected {'with' if old_images else 'without'} camera images; valid: "
-                             f"{'no --no-images' if old_images else '--no-images'} to resume, or another --out")
-        old_size = int(data.attrs.get("image_size", DEFAULT_IMAGE_SIZE))
-        if images and old_size != (image_size or DEFAULT_IMAGE_SIZE):
-            raise ValueError(f"{out} holds {old_size} px frames; valid: --image-size {old_size} to resume, or "
-                             "another --out")
-        old_wrist = bool(data.attrs.get("wrist", False))
-        if images and old_wrist != wrist:
-            raise ValueError(f"{out} was collected {'with' if old_wrist else 'without'} the wrist camera; valid: "
-                             f"{'--wrist' if old_wrist else 'no --wrist'} to resume, or another --out")
-
-
-def open_output(out: Path, suite, overwrite: bool, post_success_steps: int, noise=None,
-                 images: bool = True, image_size: int | None = None, wrist: bool = False) -> h5py.File:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists() and overwrite:
-        out.unlink()
-    if out.exists():
-        check_resumable(out, suite, post_success_steps, noise, images, image_size, wrist)
-        f = h5py.File(out, "a")
-        data = f["data"]
-        for name in demo_names(data):   # drop demos whose writing was interrupted
-            if not data[name].attrs.get("complete", False):
-                del data[name]
-        return f
-    f = h5py.File(out, "w")
-    f.attrs["suite"] = suite.name
-    f.attrs["env_info"] = json.dumps({"suite": suite.name, "action_dim": suite.action_dim,
-                                      "binary_action_dims": list(suite.binary_action_dims),
-                                      "has_image": suite.has_image, "versions": _versions()})
-    f.attrs["date"] = _dt.datetime.now().isoformat(timespec="seconds")
-    data = f.create_group("data")
-    data.attrs["suite"] = suite.name
-    data.attrs["env_args"] = json.dumps({"env_name": suite.name, "type": "vla-decode-bench", "env_kwargs": {}})
-    data.attrs["post_success_steps"] = post_success_steps
-    data.attrs["action_noise"] = json.dumps(None if noise is None else list(noise))   # DART std per action dim
-    data.attrs["images"] = images       # False: --no-images, low-dim observations only
-    if images and suite.has_image:
-        data.attrs["image_size"] = image_size or DEFAULT_IMAGE_SIZE
-        data.attrs["wrist"] = wrist          # obs/wrist_image: the hand camera's frame, the same size
-    data.attrs["total"] = 0
-    _write_stats(f, {})
-    return f
-
-
-def finalize(f: h5py.File, stats: dict) -> None:
-    data = f["data"]
-    names = demo_names(data)
-    data.attrs["total"] = int(sum(int(data[n].attrs["num_samples"]) for n in names))
-    if "mask" in f:
-        del f["mask"]
-    by_task: dict[str, list[str]] = {}
-    for n in names:
-        by_task.setdefault(str(data[n].attrs["task"]), []).append(n)
-    mask = f.create_group("mask")
-    for task, ns in by_task.items():
-        mask.create_dataset(task, data=np.array(ns, dtype="S"))
-    f.attrs["date_modified"] = _dt.datetime.now().isoformat(timespec="seconds")
-    _write_stats(f, stats)
 
 
 def _new_stats(first_episode: int) -> dict:
@@ -259,8 +116,6 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     for policies on object state; the file records it and resumes only the same way. `image_size`: the camera
     frames' side in pixels (default the suite's 64), recorded in the file as well; `wrist`: also the hand
     camera's frame (obs "wrist_image")."""
-    from tqdm import tqdm
-
     out = Path(out_path or f"data/{suite_name}_demos.hdf5")
     suite, task_names, noise = check_collect(suite_name, tasks, out, overwrite, post_success_steps, noise, images,
                                              image_size, wrist)
@@ -269,7 +124,7 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
     f = open_output(out, suite, overwrite, post_success_steps, noise, images, image_size, wrist)
     try:
         data = f["data"]
-        stats = _read_stats(f)
+        stats = read_stats(f)
         names = demo_names(data)
         next_idx = (max(int(n.split("_")[1]) for n in names) + 1) if names else 0
         have = {t: 0 for t in task_names}
@@ -281,44 +136,12 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
         bar = tqdm(total=n_demos * len(task_names), initial=sum(min(h, n_demos) for h in have.values()),
                    unit="demo", disable=not progress, mininterval=2.0, dynamic_ncols=True)
         for tname in task_names:
-            task = suite.task(tname)
             s = stats.setdefault(tname, _new_stats(seed_offset))
             if have[tname] >= n_demos or s["attempts"] >= max_attempts:
                 continue
             cam = {k: v for k, v in (("image_size", image_size), ("wrist", wrist)) if v}
-            env = task.make_env(use_image=False) if not images else task.make_env(**cam)
-            if images and hasattr(env, "render_settings"):        # what the frames are made of, for the checkpoint
-                data.attrs["render"] = json.dumps(env.render_settings)
-            expert = task.make_expert()
-            try:
-                while have[tname] < n_demos and s["attempts"] < max_attempts:
-                    episode = s["next_episode"]
-                    seed = suite.seed(tname, "demo", episode)
-                    ok, sstep, obs_l, act_l, rew_l = _run_episode(env, expert, seed, task.max_steps,
-                                                                  post_success_steps, noise)
-                    s["attempts"] += 1
-                    s["next_episode"] = episode + 1
-                    if ok:
-                        write_demo(data, f"demo_{next_idx}", obs_l, act_l, rew_l,
-                                    {"task": tname, "instruction": task.instruction, "seed": seed,
-                                     "episode": episode, "success": True, "success_step": sstep})
-                        next_idx += 1
-                        have[tname] += 1
-                        s["successes"] = have[tname]
-                        s["success_steps"].append(sstep)
-                        bar.update(1)
-                    else:
-                        s["failed_seeds"].append(seed)
-                    _write_stats(f, stats)
-                    f.flush()   # a kill loses at most the current episode
-                    bar.set_postfix_str(f"{tname} {have[tname]}/{s['attempts']}", refresh=False)
-            finally:
-                rs = env.render_stats() if images and hasattr(env, "render_stats") else {}
-                if rs.get("frames"):
-                    # median ms per frame (every camera) of this task's rendering in this collection call
-                    ms = json.loads(data.attrs.get("render_ms", "{}"))
-                    data.attrs["render_ms"] = json.dumps({**ms, tname: round(rs["render_ms"], 2)})
-                env.close()
+            next_idx, have[tname] = _collect_task(f, suite, suite.task(tname), stats, have[tname], next_idx, n_demos,
+                                                  max_attempts, post_success_steps, noise, images, cam, bar)
         bar.close()
         finalize(f, stats)
     finally:
@@ -330,6 +153,48 @@ def collect(suite_name: str, tasks: Iterable[str] | None = None, n_demos: int = 
                                            "post_success_steps": post_success_steps, "action_noise": noise,
                                            "tasks": full}, indent=2))
     return summary
+
+
+def _collect_task(f: h5py.File, suite, task, stats: dict, have: int, next_idx: int, n_demos: int, max_attempts: int,
+                  post_success_steps: int, noise, images: bool, cam: dict, bar) -> tuple[int, int]:
+    """Expert episodes of one task until it has `n_demos` demos or `max_attempts` attempts: each success written as
+    the next demo, the stats after every episode (a kill loses at most the current one). -> (next demo index, the
+    task's demos)"""
+    data, tname = f["data"], task.name
+    s = stats[tname]
+    env = task.make_env(use_image=False) if not images else task.make_env(**cam)
+    if images and hasattr(env, "render_settings"):        # what the frames are made of, for the checkpoint
+        data.attrs["render"] = json.dumps(env.render_settings)
+    expert = task.make_expert()
+    try:
+        while have < n_demos and s["attempts"] < max_attempts:
+            episode = s["next_episode"]
+            seed = suite.seed(tname, "demo", episode)
+            ok, sstep, obs_l, act_l, rew_l = _run_episode(env, expert, seed, task.max_steps, post_success_steps, noise)
+            s["attempts"] += 1
+            s["next_episode"] = episode + 1
+            if ok:
+                write_demo(data, f"demo_{next_idx}", obs_l, act_l, rew_l,
+                           {"task": tname, "instruction": task.instruction, "seed": seed,
+                            "episode": episode, "success": True, "success_step": sstep})
+                next_idx += 1
+                have += 1
+                s["successes"] = have
+                s["success_steps"].append(sstep)
+                bar.update(1)
+            else:
+                s["failed_seeds"].append(seed)
+            write_stats(f, stats)
+            f.flush()   # a kill loses at most the current episode
+            bar.set_postfix_str(f"{tname} {have}/{s['attempts']}", refresh=False)
+    finally:
+        rs = env.render_stats() if images and hasattr(env, "render_stats") else {}
+        if rs.get("frames"):
+            # median ms per frame (every camera) of this task's rendering in this collection call
+            ms = json.loads(data.attrs.get("render_ms", "{}"))
+            data.attrs["render_ms"] = json.dumps({**ms, tname: round(rs["render_ms"], 2)})
+        env.close()
+    return next_idx, have
 
 
 def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_success_steps: int, noise=None,
@@ -359,77 +224,6 @@ def check_collect(suite_name: str, tasks, out: Path, overwrite: bool, post_succe
     if out.exists() and not overwrite:
         check_resumable(out, suite, post_success_steps, noise, images, image_size, wrist)
     return suite, task_names, noise
-
-
-def check_demo_file(path, obs_keys=None) -> int:
-    """A demonstration file a command is about to read: there, HDF5, with demos under data/ and the observation
-    keys the model perceives (checked on the first demo; raises with what is valid). -> how many demos it holds."""
-    path = Path(path)
-    made_by = f"an HDF5 file of demonstrations (`python -m suites.collect --suite <suite> --out {path}` writes one)"
-    if not path.is_file():
-        raise FileNotFoundError(f"demonstration file {path} does not exist; valid: {made_by}")
-    if not h5py.is_hdf5(path):
-        raise ValueError(f"{path} is not an HDF5 file; valid: {made_by}")
-    with h5py.File(path, "r") as f:
-        names = demo_names(f["data"]) if isinstance(f.get("data"), h5py.Group) else []
-        if not names:
-            raise ValueError(f"{path} holds no demonstrations (no data/demo_* groups); valid: {made_by}")
-        have = sorted(f["data"][names[0]]["obs"].keys()) if "obs" in f["data"][names[0]] else []
-    missing = [k for k in (obs_keys or ()) if k != "prev_action" and k not in have]
-    if missing:
-        raise KeyError(f"{path}: its demonstrations have no observation {', '.join(missing)}; valid: keys "
-                       f"it has ({', '.join(have)}), or demonstrations collected with them")
-    return len(names)
-
-
-def load_demos(path: str | os.PathLike | list, tasks: Iterable[str] | None = None,
-               obs_keys: Iterable[str] | None = None) -> list[dict[str, Any]]:
-    """Read demos as [{name, obs: {key: array}, actions, task, instruction, seed, success}].
-
-    `path` may be several files (a list, or one string with comma-separated paths, e.g. collections run in
-    parallel on disjoint task sets); their demos are concatenated in the order given.
-    Also reads plain robomimic/LIBERO files: a missing task falls back to the file name (LIBERO's
-    "<task>_demo.hdf5"), a missing instruction to data.attrs["problem_info"]["language_instruction"]."""
-    if isinstance(path, (list, tuple)) or "," in str(path):
-        parts = list(path) if isinstance(path, (list, tuple)) else [q for q in str(path).split(",") if q]
-        return [d for q in parts for d in load_demos(q, tasks, obs_keys)]
-    path = Path(path)
-    check_demo_file(path)
-    want_tasks = set(tasks) if tasks is not None else None
-    keys = list(obs_keys) if obs_keys is not None else None
-    out = []
-    with h5py.File(path, "r") as f:
-        data = f["data"]
-        default_task = path.stem.removesuffix("_demo")
-        default_instr = ""
-        if "problem_info" in data.attrs:
-            try:
-                default_instr = json.loads(data.attrs["problem_info"]).get("language_instruction", "")
-            except (TypeError, ValueError):
-                pass
-        if not default_instr:
-            default_instr = default_task.replace("_", " ")
-        for name in demo_names(data):
-            g = data[name]
-            if "complete" in g.attrs and not g.attrs["complete"]:
-                continue
-            task = _attr_str(g.attrs.get("task", default_task))
-            if want_tasks is not None and task not in want_tasks:
-                continue
-            og = g["obs"] if "obs" in g else {}
-            obs = {k: og[k][()] for k in og.keys() if keys is None or k in keys}
-            seed = g.attrs.get("seed")
-            succ = g.attrs.get("success")
-            out.append({"name": name, "file": str(path), "obs": obs,
-                        "actions": np.asarray(g["actions"][()], dtype=np.float32),
-                        "task": task, "instruction": _attr_str(g.attrs.get("instruction", default_instr)),
-                        "seed": int(seed) if seed is not None else None,
-                        "success": bool(succ) if succ is not None else None})
-    return out
-
-
-def _attr_str(v) -> str:
-    return v.decode() if isinstance(v, bytes) else str(v)
 
 
 @command
@@ -465,7 +259,6 @@ def main(argv: list[str] | None = None) -> int:
     with refusing():                    # before the output file is created or opened for writing
         check_collect(a.suite, tasks, Path(out), a.overwrite, a.post_success_steps, noise, not a.no_images,
                       a.image_size, a.wrist)
-    import time
     t0 = time.time()
     summary = collect(a.suite, tasks, a.demos, out, seed_offset=a.seed_offset,
                       max_attempts_factor=a.max_attempts_factor, post_success_steps=a.post_success_steps,

@@ -12,7 +12,7 @@ way back from the states its own errors lead to -- the states where the closed-l
 (experiments/probes/label_closed_loop.py) finds it off its expert.
 
 Every episode is kept, successful or not (truncated at the first success, as the runner ends episodes there), in the
-layout of suites.collect, so training.train reads it as it reads demonstrations. Per demo attrs add `success`,
+layout of suites/demos.py, so training.train reads it as it reads demonstrations. Per demo attrs add `success`,
 `policy_share` (share of steps the policy drove) and `expert_disagreement` (share of policy-driven steps whose action
 was off the label by > 0.5 on some dimension). Resumable: the episodes already in the file are skipped.
 """
@@ -21,12 +21,24 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import h5py
 import numpy as np
+import torch
+from tqdm import tqdm
+
+from bench.execution.policy import TokenPolicy
+from common.cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
+from common.files import atomic_path
+from models.checkpoint import checkpoint_path, load_checkpoint
+from models.prefix import IMAGE_KEYS
+from suites import get_suite
+from suites.demos import check_resumable, demo_names, finalize, open_output, write_demo
 
 BIG_ERROR = 0.5          # an action off its label by more than this on a dimension (also experiments/probes/label_closed_loop.py)
 
@@ -67,20 +79,14 @@ def drive_episode(env, expert, policy, task, seed: int, beta: float, rng: np.ran
     return obs_l, lab_l, rew_l, stats
 
 
-def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: str, seed_offset: int,
-           tasks=None, seed: int = 0, progress: bool = True) -> dict:
-    from tqdm import tqdm
-
-    from bench.methods import checkpoint_path
-    from bench.execution.policy import TokenPolicy
-    from models.checkpoint import load_checkpoint
-    from suites import get_suite
-    from suites.collect import demo_names, finalize, open_output, write_demo
-
+def check_dagger(suite_name: str, model: str, episodes: int, beta: float, out_path, seed_offset: int,
+                 tasks=None, seed: int = 0):
+    """Everything `dagger` checks before it collects (read-only: a refusal leaves --out as it was). -> (suite, task
+    names, the policy, the run's record: its model, beta, seeds and decoder)."""
     if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"--beta is the chance the expert drives a chunk, in [0, 1]; got {beta}")
+        raise ValueError(f"--beta {beta}: out of range; valid: the chance the expert drives a chunk, in [0, 1]")
     if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+        raise ValueError(f"--episodes {episodes}; valid: an integer >= 1")
     suite = get_suite(suite_name)
     task_names = [suite.task(t).name for t in tasks] if tasks else list(suite.tasks)   # aliases too
     for t in task_names:
@@ -88,19 +94,31 @@ def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: st
     ck = checkpoint_path(suite_name, model)
     net, atok, itok, _ = load_checkpoint(ck, suite=suite_name, action_dim=suite.action_dim)
     if net.cfg.image_size:
-        raise ValueError(f"{ck} is a camera policy; DAgger here drives object-state policies (envs without images)")
+        raise ValueError(f"{ck} is a camera policy; valid: an object-state policy (DAgger here drives envs "
+                         "without images)")
+    run_info = {"model": str(ck), "beta": beta, "seed_offset": seed_offset, "seed": seed, "decoder": "ar"}
+    out = output_path("--out", out_path, kind="file")
+    if out.exists():
+        check_resumable(out, suite, 0, None, images=False)
+        with h5py.File(out, "r") as f:
+            old = f["data"].attrs.get("dagger")
+        if old is not None and json.loads(old) != run_info:
+            raise ValueError(f"{out} was collected by another DAgger run ({old}); valid: another --out")
     policy = TokenPolicy(net, atok, itok, "ar", seed=seed)
     policy.chunk = net.cfg.chunk
-    run_info = {"model": str(ck), "beta": beta, "seed_offset": seed_offset, "seed": seed, "decoder": "ar"}
+    return suite, task_names, policy, run_info
 
+
+def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: str, seed_offset: int,
+           tasks=None, seed: int = 0, progress: bool = True, checked=None) -> dict:
+    """`checked`: what check_dagger returned for these arguments (else it is called here)."""
+    suite, task_names, policy, run_info = checked or check_dagger(suite_name, model, episodes, beta, out_path,
+                                                                  seed_offset, tasks, seed)
     out = Path(out_path)
     f = open_output(out, suite, False, 0, None, images=False)
     per_task: dict[str, dict] = {}
     try:
         data = f["data"]
-        old = data.attrs.get("dagger")
-        if old is not None and json.loads(old) != run_info:
-            raise ValueError(f"{out} was collected by another DAgger run ({old}); use another --out")
         data.attrs["dagger"] = json.dumps(run_info)
         names = demo_names(data)
         done = {(str(data[n].attrs["task"]), int(data[n].attrs["episode"])) for n in names}
@@ -144,32 +162,37 @@ def dagger(suite_name: str, model: str, episodes: int, beta: float, out_path: st
     return summary
 
 
+def check_relabel(suite_name: str, src, dst) -> tuple:
+    """-> (suite, source path, destination path), or the reason relabel would refuse them (nothing written)."""
+    src_p, dst_p = Path(src), Path(dst)
+    if not src_p.is_file():
+        raise FileNotFoundError(f"--relabel {src_p}: no such file; valid: a demonstration or DAgger file")
+    if src_p.resolve() == dst_p.resolve():
+        raise ValueError(f"--out {dst_p} is the source; valid: a new file (relabel writes a copy, other than the "
+                         "source)")
+    suite = get_suite(suite_name)
+    with h5py.File(src_p, "r") as f:
+        if f.attrs.get("suite") != suite.name:
+            raise ValueError(f"{src_p} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}; valid: a file of "
+                             f"suite {suite.name!r}, or --suite {f.attrs.get('suite')}")
+    output_path("--out", dst_p, kind="file")
+    return suite, src_p, dst_p
+
+
 def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
     """Copy a demonstration or DAgger file with every action replaced by the suite's (Markov) expert's action on
     that step's observation -- how earlier files follow an expert change without being collected again. The
     source file is left as it is; `dst` records where its labels came from (data attrs "relabelled_from")."""
-    import shutil
+    suite, src_p, dst_p = check_relabel(suite_name, src, dst)   # checked before copying: a refusal writes nothing
+    with atomic_path(dst_p) as tmp:     # the copy appears at dst only once every demo is relabelled
+        shutil.copyfile(src_p, tmp)
+        changed, total = _relabel_in_place(suite, tmp, src_p, progress)
+    return {"src": str(src_p), "dst": str(dst_p), "steps": total, "changed_share": changed / max(total, 1)}
 
-    import h5py
-    from tqdm import tqdm
 
-    from models.prefix import IMAGE_KEYS
-    from suites import get_suite
-    from suites.collect import demo_names
-
-    src_p, dst_p = Path(src), Path(dst)
-    if not src_p.is_file():
-        raise FileNotFoundError(f"no file {src_p} to relabel")
-    if src_p.resolve() == dst_p.resolve():
-        raise ValueError("relabel writes a new file; give an --out other than the source")
-    suite = get_suite(suite_name)
-    with h5py.File(src_p, "r") as f:         # checked before copying, so a refused file leaves nothing behind
-        if f.attrs.get("suite") != suite.name:
-            raise ValueError(f"{src_p} holds suite {f.attrs.get('suite')!r}, not {suite.name!r}")
-    tmp = dst_p.with_suffix(".partial.hdf5")
-    shutil.copyfile(src_p, tmp)
+def _relabel_in_place(suite, path: Path, src_p: Path, progress: bool) -> tuple[int, int]:
     changed = total = 0
-    with h5py.File(tmp, "a") as f:
+    with h5py.File(path, "a") as f:
         data = f["data"]
         experts = {}
         for n in tqdm(demo_names(data), disable=not progress, mininterval=2.0, desc=f"relabel {src_p.name}"):
@@ -185,17 +208,18 @@ def relabel(suite_name: str, src: str, dst: str, progress: bool = True) -> dict:
             total += len(old)
             g["actions"][...] = new
         data.attrs["relabelled_from"] = json.dumps({"file": str(src_p), "steps": total, "changed": changed})
-    tmp.replace(dst_p)
-    return {"src": str(src_p), "dst": str(dst_p), "steps": total, "changed_share": changed / max(total, 1)}
+    return changed, total
 
 
+@command
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", required=True)
     p.add_argument("--model", help="checkpoint name shipped for the suite (e.g. teacher_state) or folder")
-    p.add_argument("--episodes", type=int, default=20, help="episodes per task")
-    p.add_argument("--beta", type=float, default=0.25, help="chance the expert drives a chunk instead of the policy")
-    p.add_argument("--seed-offset", type=int, default=2000, help="first demo-split episode index")
+    p.add_argument("--episodes", type=int_at_least(1), default=20, help="episodes per task")
+    p.add_argument("--beta", type=number_in(0, 1), default=0.25,
+                   help="chance the expert drives a chunk instead of the policy")
+    p.add_argument("--seed-offset", type=int_at_least(0), default=2000, help="first demo-split episode index")
     p.add_argument("--tasks", default="", help="comma-separated task names (default: all)")
     p.add_argument("--out", required=True, help="output HDF5 (resumed if it exists)")
     p.add_argument("--seed", type=int, default=0)
@@ -204,22 +228,19 @@ def main(argv=None) -> int:
                                                     "DAgger file) relabelled by the current expert")
     a = p.parse_args(argv)
     if a.relabel:
-        try:
-            print(json.dumps(relabel(a.suite, a.relabel, a.out, not a.no_progress)))
-        except (KeyError, ValueError, FileNotFoundError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        with refusing():
+            check_relabel(a.suite, a.relabel, a.out)
+        print(json.dumps(relabel(a.suite, a.relabel, a.out, not a.no_progress)))
         return 0
     if not a.model:
-        p.error("--model is required unless --relabel")
-    import torch
+        raise Refused("--model is missing", "--model NAME (a checkpoint shipped for the suite, or a folder), "
+                                            "or --relabel SRC")
     torch.set_num_threads(1)
-    try:
-        s = dagger(a.suite, a.model, a.episodes, a.beta, a.out, a.seed_offset,
-                   [t for t in a.tasks.split(",") if t] or None, a.seed, not a.no_progress)
-    except (KeyError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    args = (a.suite, a.model, a.episodes, a.beta, a.out, a.seed_offset, [t for t in a.tasks.split(",") if t] or None,
+            a.seed)
+    with refusing():
+        checked = check_dagger(*args)
+    s = dagger(*args, progress=not a.no_progress, checked=checked)
     for t, v in s["tasks"].items():
         print(f"{t:40s} {v['successes']:3d}/{v['episodes']:<3d} steps {v['steps']:6d} off-label {v['disagreement']:.2f}")
     return 0

@@ -1,13 +1,23 @@
-"""From demonstrations (robomimic/LIBERO HDF5 layout) to training tensors: one sample per time step, holding the
-prefix inputs at that step and the next `chunk` actions (the last action repeated past the end of a demo)."""
+"""From demonstrations (suites/demos.py: robomimic/LIBERO HDF5 layout) to training tensors: one sample per time step,
+holding the prefix inputs at that step and the next `chunk` actions (the last action repeated past the end of a
+demo); and which demonstrations a training holds out for validation."""
 from __future__ import annotations
 
+import json
+
+import h5py
 import numpy as np
 import torch
 
 from models.prefix import IMAGE_KEYS, pad_features
 from models.tokenizers import InstructionTokenizer
+from suites.demos import load_demos
 
+
+def split_demos(n_demos: int, val_share: float, seed: int) -> np.ndarray:
+    """The demonstrations held out for validation: a `val_share` of `n_demos` (at least one), drawn with `seed`."""
+    rng = np.random.default_rng(seed)
+    return rng.permutation(n_demos)[: max(1, int(round(val_share * n_demos)))] if val_share > 0 else np.array([], int)
 
 
 def chunk_actions(actions: np.ndarray, chunk: int) -> np.ndarray:
@@ -51,8 +61,6 @@ def load_samples(path, chunk: int, instr_tok: InstructionTokenizer, obs_keys) ->
     """build_samples of the demonstrations in `path` (one file or comma-separated files) -> (samples, demos). Camera
     frames are read from the files straight into one preallocated array per key, not loaded per demo and then
     concatenated: at 128 px with the wrist camera that copy alone was 13.5 GB for 556 demonstrations."""
-    import h5py
-    from suites.collect import load_demos
     frames = [k for k in obs_keys if k in IMAGE_KEYS]
     demos = load_demos(path, obs_keys=[k for k in obs_keys if k not in IMAGE_KEYS])
     data = build_samples(demos, chunk, instr_tok, [k for k in obs_keys if k not in IMAGE_KEYS])
@@ -85,9 +93,6 @@ def load_samples(path, chunk: int, instr_tok: InstructionTokenizer, obs_keys) ->
 def render_record(path) -> dict:
     """Per demonstration file: how its camera frames were rendered (frame size, wrist camera, the renderer's
     settings and median ms per frame where the collection recorded them), for a camera checkpoint's record."""
-    import json
-
-    import h5py
     out = {}
     for q in [q for q in str(path).split(",") if q]:
         with h5py.File(q, "r") as f:

@@ -18,6 +18,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -27,13 +28,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from common.cli import Parser, command, int_at_least, number_in, refusing
-
-from models.checkpoint import load_checkpoint, save_checkpoint
-from models.prefix import action_tokens, to_prefix, tokens_to_actions
-from training.data import load_samples
+from common.cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
+from common.provenance import git_revision
+from decoders.jacobi import decode_jacobi
+from models.checkpoint import SHIPPED, checkpoint_path, load_checkpoint, recorded_path, save_checkpoint
 from models.device import add_device_args, check_device, model_device
-from training.train import evaluate, git_rev, load_train_state, save_train_state, split_demos
+from models.prefix import action_tokens, to_prefix, tokens_to_actions
+from training.checks import checkpoint, demo_files, known_suite, resume_state
+from training.data import load_samples
+from training.train import evaluate, load_train_state, save_train_state
 
 LABELS = ("mixed", "teacher", "gt")
 
@@ -61,13 +64,12 @@ def no_dropout(model: nn.Module) -> None:
 def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx: np.ndarray, path: Path,
                          batch: int = 256, seed: int = 0) -> Path:
     """Append Jacobi trajectories of `idx` samples to `path` (HDF5), shard by shard; skips shards already there."""
-    from decoders.jacobi import decode_jacobi
     n = teacher.tokens_per_chunk
     R = n + 2                                             # rows: initial guess + at most n+1 passes
     path.parent.mkdir(parents=True, exist_ok=True)
     with h5py.File(path, "a") as f:
         if "sample" not in f:
-            f.attrs.update(n=n, complete=False, teacher_rev=git_rev())
+            f.attrs.update(n=n, complete=False, teacher_rev=git_revision())
             f.create_dataset("planned", data=idx)
             for name, shape, dt in (("sample", (), "i8"), ("passes", (), "i4"), ("trajectory", (R, n), "i2"),
                                     ("fixed_point", (n,), "i2"), ("gt", (n,), "i2"), ("teacher_l1", (), "f4")):
@@ -169,7 +171,6 @@ def ar_loss(student, prefix: dict, labels: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def mean_jacobi_passes(model, data: dict, idx: np.ndarray, batch: int = 256, seed: int = 0) -> float:
-    from decoders.jacobi import decode_jacobi
     model.eval()
     passes = []
     for s in range(0, len(idx), batch):
@@ -194,20 +195,19 @@ def require_same_shape(what: str, model, tok, teacher, teacher_tok, teacher_path
         raise ValueError(f"{what}: its model or action tokenizer differs from {teacher_path}'s; valid: {valid}")
 
 
-def _today(path) -> Path:
-    """A checkpoint path under today's name: a shipped checkpoint recorded under a former name (names.json's
-    aliases, e.g. teacher_objects = teacher) resolves to the folder it is now."""
-    from models.checkpoint import SHIPPED, shipped_path
+def today_folder(path) -> Path:
+    """A checkpoint path as a record gives it, as the folder it is today: a shipped checkpoint recorded under a
+    former name (names.json's aliases, e.g. teacher_objects = teacher) resolves to the folder it is now."""
     p = Path(path)
-    if p.parent.parent.resolve() == SHIPPED.resolve():
-        p = shipped_path(p.parent.name, p.name) or p
+    if Path(recorded_path(p.parent.parent)) == Path(recorded_path(SHIPPED)):
+        p = checkpoint_path(p.parent.name, p.name)
     return p.resolve()
 
 
 def require_student_of(init_path: Path, init_cfg: dict, teacher_path: Path) -> None:
     """--init continues a student of the teacher being distilled, not of another one."""
     init_teacher = init_cfg.get("record", {}).get("teacher")
-    if init_teacher is not None and _today(init_teacher) != _today(teacher_path):
+    if init_teacher is not None and today_folder(init_teacher) != today_folder(teacher_path):
         raise ValueError(f"--init {init_path} was distilled from {init_teacher}, not from {teacher_path}; valid: a "
                          "student of the teacher being distilled")
 
@@ -215,6 +215,72 @@ def require_student_of(init_path: Path, init_cfg: dict, teacher_path: Path) -> N
 def states_file(traj_path: Path, model_path: Path) -> Path:
     """Where --student-states keeps that model's trajectories, beside the teacher's."""
     return traj_path.with_name(f"{traj_path.stem}_states_{model_path.name}.h5")
+
+
+def load_student(teacher_path: Path, init_path: Path | None, data: dict, val_idx: np.ndarray, device):
+    """-> (the teacher, its action and instruction tokenizers, its mean Jacobi passes on the validation samples, the
+    student to train: a fresh copy of the teacher or of --init's student, and the record of the students --init
+    continues, None without --init)."""
+    teacher, atok, itok, _ = load_checkpoint(teacher_path, device=device)
+    teacher_passes = mean_jacobi_passes(teacher.eval(), data, val_idx)
+    student, init_tok, _, icfg = load_checkpoint(init_path or teacher_path, device=device)  # a fresh copy
+    init_chain = None
+    if init_path is not None:
+        require_same_shape(f"--init {init_path}", student, init_tok, teacher, atok, teacher_path)
+        require_student_of(init_path, icfg, teacher_path)
+        # the chain of students this one continues, so the record says how many steps and which w came before
+        init_chain = {k: icfg.get("record", {}).get(k) for k in ("w", "steps", "labels", "trajectories", "git_rev",
+                                                                 "init", "init_record")}
+    return teacher, atok, itok, teacher_passes, student, init_chain
+
+
+@dataclass
+class StudentSteps:
+    """What every stage-2 step reads: the trajectories as tensors, their AR labels, and the loss's settings."""
+    samples: np.ndarray             # (N,) the training sample each trajectory decodes
+    labels: torch.Tensor            # (N, n) L_AR's labels (mixed_labels)
+    y_star: torch.Tensor            # (N, n) each trajectory's fixed point
+    trajectory: torch.Tensor        # (N, R, n) its states, row 0 the initial guess
+    passes: torch.Tensor            # (N,) its passes: rows 0..passes are states it visited
+    batch: int
+    w: float
+    consistency: bool
+    fused_share: float
+    teacher: nn.Module | None       # L_C's target model with --target teacher, else None (the student itself)
+
+
+def student_step(student, data: dict, st: StudentSteps, opt, sched, g: torch.Generator, device, amp_dtype):
+    """One optimiser step of L_C + w L_AR on a batch drawn from `g`. -> (L_C, L_AR)"""
+    b = torch.randint(len(st.labels), (st.batch,), generator=g)
+    pre = _prefix_batch(data, st.samples[b.numpy()], device)
+    with torch.autocast(torch.device(device).type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
+        loss_ar = ar_loss(student, pre, st.labels[b].to(device))
+        loss_c = torch.zeros((), device=device)
+        if st.consistency:
+            j = (torch.rand(st.batch, generator=g) * (st.passes[b] + 1).float()).long()     # a random row 0..passes
+            state = st.trajectory[b, j]
+            if st.fused_share:          # drawn only when set, so the seed's recipe keeps its random stream
+                state = fused_states(state, st.trajectory[b, 0], st.fused_share, student.vocab_size, g)
+            loss_c = consistency_loss(student, pre, state.to(device), st.y_star[b].to(device), st.teacher)
+    loss = loss_c.float() + st.w * loss_ar.float()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+    opt.step()
+    sched.step()
+    return loss_c, loss_ar
+
+
+def student_optimiser(student, lr: float, steps: int, seed: int):
+    """The student in training mode without dropout, its optimiser and schedule, and the generator its batches and
+    states are drawn from. -> (optimiser, schedule, generator)"""
+    no_dropout(student)
+    student.train()
+    opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
+    # a valid warm-up share for any step count: OneCycleLR divides by warm * steps - 1, zero at 0.5 of 2 steps
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps,
+                                                pct_start=min(0.45, max(0.05, 2 / steps)))
+    return opt, sched, torch.Generator().manual_seed(seed)
 
 
 def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx: np.ndarray, steps: int,
@@ -229,38 +295,23 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
     `fused_share` (not the seed's): that share of L_C's states is one_forward's fused-pass state (`fused_states`)."""
     if target not in TARGETS:
         raise ValueError(f"unknown consistency target {target!r}; valid: {', '.join(TARGETS)}")
-    teacher_model, atok, itok, tcfg = load_checkpoint(teacher_path, device=device)
-    teacher_passes = mean_jacobi_passes(teacher_model.eval(), data, val_idx)
-    teacher = teacher_model if target == "teacher" else None
-    student, init_tok, _, icfg = load_checkpoint(init_path or teacher_path, device=device)  # a fresh copy
-    init_chain = None
-    if init_path is not None:
-        require_same_shape(f"--init {init_path}", student, init_tok, teacher_model, atok, teacher_path)
-        require_student_of(init_path, icfg, teacher_path)
-        # the chain of students this one continues, so the record says how many steps and which w came before
-        init_chain = {k: icfg.get("record", {}).get(k) for k in ("w", "steps", "labels", "trajectories", "git_rev",
-                                                                 "init", "init_record")}
+    teacher, atok, itok, teacher_passes, student, init_chain = load_student(teacher_path, init_path, data, val_idx,
+                                                                            device)
     delta_max = float(np.quantile(traj["teacher_l1"], delta_q))
-    lab = torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"], delta_max, labels)).long()
-    y_star, traj_t = torch.as_tensor(traj["fixed_point"]).long(), torch.as_tensor(traj["trajectory"]).long()
-    passes = torch.as_tensor(traj["passes"]).long()
-    no_dropout(student)
-    student.train()
-    opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=0.01)
-    # a valid warm-up share for any step count: OneCycleLR divides by warm * steps - 1, zero at 0.5 of 2 steps
-    warm = min(0.45, max(0.05, 2 / steps))
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=warm)
-    g = torch.Generator().manual_seed(seed)
+    st = StudentSteps(traj["sample"], torch.as_tensor(mixed_labels(traj["fixed_point"], traj["gt"], traj["teacher_l1"],
+                                                                   delta_max, labels)).long(),
+                      torch.as_tensor(traj["fixed_point"]).long(), torch.as_tensor(traj["trajectory"]).long(),
+                      torch.as_tensor(traj["passes"]).long(), batch, w, consistency, fused_share,
+                      teacher if target == "teacher" else None)
+    opt, sched, g = student_optimiser(student, lr, steps, seed)
     hyper = {"steps": steps, "batch": batch, "lr": lr, "w": w, "labels": labels, "consistency": consistency,
-             "delta_quantile": delta_q, "teacher": str(teacher_path), "n_traj": int(len(lab))}
-    if target != "student":                       # only when set, so older training states still resume
-        hyper["target"] = target
-    if init_path is not None:
-        hyper["init"] = str(init_path)
-    if fused_share:
-        hyper["fused_share"] = fused_share
-    if amp_dtype != torch.float32:                # mixed precision changes the result: part of the settings
-        hyper["dtype"] = str(amp_dtype).removeprefix("torch.")
+             "delta_quantile": delta_q, "teacher": recorded_path(teacher_path), "n_traj": int(len(st.labels)),
+             # the options below only when set, so older training states still resume
+             **({"target": target} if target != "student" else {}),
+             **({"init": recorded_path(init_path)} if init_path is not None else {}),
+             **({"fused_share": fused_share} if fused_share else {}),
+             # mixed precision changes the result: part of the settings
+             **({"dtype": str(amp_dtype).removeprefix("torch.")} if amp_dtype != torch.float32 else {})}
     t0, history, start = time.time(), [], 0
     if resume:
         start, history, elapsed = load_train_state(state_path, student, opt, sched, g, hyper, seed)
@@ -268,23 +319,7 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         print(f"resumed from {state_path} at step {start}")
     bar = tqdm(range(start, steps), desc="distill", mininterval=2, initial=start, total=steps)
     for step in bar:
-        b = torch.randint(len(lab), (batch,), generator=g)
-        pre = _prefix_batch(data, traj["sample"][b.numpy()], device)
-        with torch.autocast(torch.device(device).type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
-            loss_ar = ar_loss(student, pre, lab[b].to(device))
-            loss_c = torch.zeros((), device=device)
-            if consistency:
-                j = (torch.rand(batch, generator=g) * (passes[b] + 1).float()).long()     # a random row 0..passes
-                state = traj_t[b, j]
-                if fused_share:          # drawn only when set, so the seed's recipe keeps its random stream
-                    state = fused_states(state, traj_t[b, 0], fused_share, student.vocab_size, g)
-                loss_c = consistency_loss(student, pre, state.to(device), y_star[b].to(device), teacher)
-        loss = loss_c.float() + w * loss_ar.float()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
-        opt.step()
-        sched.step()
+        loss_c, loss_ar = student_step(student, data, st, opt, sched, g, device, amp_dtype)
         bar.set_postfix(l_c=f"{loss_c.item():.3f}", l_ar=f"{loss_ar.item():.3f}")
         if (step + 1) % 250 == 0 or step + 1 == steps:
             history.append({"step": step + 1, "l_c": loss_c.item(), "l_ar": loss_ar.item(),
@@ -293,34 +328,55 @@ def train_student(teacher_path: Path, out: Path, data: dict, traj: dict, val_idx
         if state_path is not None and save_every and (step + 1) % save_every == 0 and step + 1 < steps:
             save_train_state(state_path, step + 1, student, opt, sched, g, hyper, seed, history, time.time() - t0)
     student.eval()
-    gt_val = action_tokens(atok, data["actions"])
-    ev = evaluate(student, data, gt_val, val_idx)
+    val_gt = evaluate(student, data, action_tokens(atok, data["actions"]), val_idx)
     student_passes = mean_jacobi_passes(student, data, val_idx)
     record = {"kind": "student", "objective": "L_C + w L_AR (consistency distillation, mixed labels)",
-              "teacher": str(teacher_path), "labels": labels, "w": w, "consistency": consistency,
-              "consistency_target": target, "fused_share": fused_share, "init": str(init_path) if init_path else None,
+              "teacher": recorded_path(teacher_path), "labels": labels, "w": w, "consistency": consistency,
+              "consistency_target": target, "fused_share": fused_share,
+              "init": recorded_path(init_path) if init_path else None,
               "init_record": init_chain, "delta_max": delta_max, "delta_quantile": delta_q,
               "gt_label_share": float((traj["teacher_l1"] > delta_max).mean()) if labels == "mixed" else None,
-              "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_rev(),
+              "steps": steps, "batch": batch, "lr": lr, "seed": seed, "git_rev": git_revision(),
               "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
               "val_jacobi_passes": {"teacher": teacher_passes, "student": student_passes},
-              "val_gt": ev, "history": history, **record_extra}
+              "val_gt": val_gt, "history": history, **record_extra}
     save_checkpoint(out, student, atok, itok, record)
     return record
 
 
-def teacher_folder(suite: str, teacher: str) -> Path:
-    """An existing folder as given, else the checkpoint of that name shipped for the suite."""
-    p = Path(teacher)
-    if p.is_dir():
-        return p
-    from models.checkpoint import shipped_path
-    shipped = shipped_path(suite, teacher)                  # former names too (models/checkpoints/<suite>/names.json)
-    return Path("models/checkpoints") / suite / (shipped.name if shipped else teacher)
+def check_distill(a, teacher_path: Path, traj_path: Path, out: Path, state_path: Path):
+    """Every path and option of the command, before any work. -> the teacher, loaded (model, action tokenizer,
+    instruction tokenizer, config)."""
+    known_suite(a.suite)
+    teacher = checkpoint("--teacher", teacher_path, suite=a.suite)
+    model, atok = teacher[0], teacher[1]
+    obs_keys = teacher[3].get("record", {}).get("hyper", {}).get("obs_keys")
+    if obs_keys is None:
+        raise Refused(f"--teacher {teacher_path}: its record names no observation keys",
+                      "a teacher written by `python -m training.train`")
+    demo_files("--data", a.data or f"data/{a.suite}_demos.hdf5", obs_keys)
+    for flag, name in (("--init", a.init), ("--student-states", a.student_states)):
+        if name:
+            path = checkpoint_path(a.suite, name)
+            other, otok, _, ocfg = checkpoint(flag, path, suite=a.suite)
+            with refusing():
+                require_same_shape(f"{flag} {path}", other, otok, model, atok, teacher_path)
+                if flag == "--init":
+                    require_student_of(path, ocfg, teacher_path)
+    if a.stage == "train":          # stage 2 alone reads what stage 1 wrote
+        with refusing("--stage train: "):
+            traj = load_trajectories(traj_path)
+            if a.student_states:
+                with_student_states(traj, load_trajectories(states_file(traj_path,
+                                                                        checkpoint_path(a.suite, a.student_states))))
+    if a.resume:
+        resume_state(state_path)
+    output_path("--out", out)
+    output_path("--traj", traj_path, kind="file")
+    return teacher
 
 
-@command
-def main(argv=None):
+def parse(argv) -> argparse.Namespace:
     ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--stage", choices=("all", "trajectories", "train"), default="all")
@@ -353,14 +409,18 @@ def main(argv=None):
                     help="stage 2: write the training state every N steps")
     ap.add_argument("--resume", action="store_true", help="stage 2: continue an interrupted training")
     add_device_args(ap, "the teacher's decoding and the student's training")
-    a = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+@command
+def main(argv=None):
+    a = parse(argv)
     with refusing():
         device, amp_dtype = check_device(a.device, a.dtype)
     if a.threads:
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
-    from training.checks import check_distill
-    teacher_path = teacher_folder(a.suite, a.teacher or "teacher")
+    teacher_path = checkpoint_path(a.suite, a.teacher or "teacher")
     traj_path = Path(a.traj or f"runs/distill/{a.suite}/trajectories.h5")
     out = Path(a.out or f"models/checkpoints/{a.suite}/student")
     state_path = Path(f"runs/distill/{a.suite}/{Path(a.out or 'student').name}_state.pt")
@@ -371,14 +431,12 @@ def main(argv=None):
     data, _ = load_samples(a.data or f"data/{a.suite}_demos.hdf5", teacher.cfg.chunk, itok, obs_keys)
     train_idx, val_idx = split_samples(data, tcfg["record"], a.every)
     gt = action_tokens(atok, data["actions"])
-    states_path = None
-    if a.student_states:
-        states_model_path = teacher_folder(a.suite, a.student_states)
-        states_path = states_file(traj_path, states_model_path)
+    states_model = checkpoint_path(a.suite, a.student_states) if a.student_states else None
+    states_path = states_file(traj_path, states_model) if states_model is not None else None
     if a.stage in ("all", "trajectories"):
         collect_trajectories(teacher, atok, data, gt, train_idx, traj_path, seed=a.seed)
         if states_path is not None:
-            smodel = load_checkpoint(states_model_path, device=device)[0]   # its shape was checked against the teacher's
+            smodel = load_checkpoint(states_model, device=device)[0]   # its shape was checked against the teacher's
             # other random guesses than the teacher's, so row 0 is not the teacher's row 0 again
             collect_trajectories(smodel.eval(), atok, data, gt, train_idx, states_path, seed=a.seed + 7919)
     if a.stage in ("all", "train"):
@@ -389,12 +447,10 @@ def main(argv=None):
             states = load_trajectories(states_path)
             traj = with_student_states(traj, states)
             extra.update(student_states=str(states_path), student_states_mean_passes=float(states["passes"].mean()))
-        rec = train_student(teacher_path, out, data, traj,
-                            val_idx, a.steps, a.batch, a.lr, a.w, a.labels, not a.no_consistency,
-                            a.delta_quantile, a.seed, extra,
-                            state_path=state_path,
+        rec = train_student(teacher_path, out, data, traj, val_idx, a.steps, a.batch, a.lr, a.w, a.labels,
+                            not a.no_consistency, a.delta_quantile, a.seed, extra, state_path=state_path,
                             save_every=a.save_every, resume=a.resume, target=a.target,
-                            init_path=teacher_folder(a.suite, a.init) if a.init else None,
+                            init_path=checkpoint_path(a.suite, a.init) if a.init else None,
                             device=device, amp_dtype=amp_dtype, fused_share=a.fused_share)
         print(json.dumps({k: rec[k] for k in ("val_jacobi_passes", "val_gt", "delta_max", "train_wall_s")}, indent=1))
     return 0

@@ -18,10 +18,10 @@ import sys
 from pathlib import Path
 
 from common.cli import Parser, Refused, command, number_in, output_path, refusing
-
-from models.checkpoint import load_checkpoint, save_checkpoint
-from training.distill import require_same_shape, teacher_folder
-from training.train import git_rev
+from common.provenance import git_revision
+from models.checkpoint import checkpoint_path, load_checkpoint, recorded_path, save_checkpoint
+from training.checks import known_suite
+from training.distill import require_same_shape, today_folder
 
 
 def check_interpolate(a_path: Path, b_path: Path, alpha: float, out: Path, suite: str | None = None):
@@ -38,7 +38,8 @@ def check_interpolate(a_path: Path, b_path: Path, alpha: float, out: Path, suite
         b = load_checkpoint(b_path, suite=suite)
     require_same_shape(f"--b {b_path}", b[0], b[1], a[0], a[1], a_path, valid="a student of --a's teacher")
     teachers = {str(p): c.get("record", {}).get("teacher") for p, c in ((a_path, a[3]), (b_path, b[3]))}
-    if None in teachers.values() or len(set(teachers.values())) != 1:
+    # one teacher however each record names it (a former name of a shipped teacher is the same teacher)
+    if None in teachers.values() or len({today_folder(t) for t in teachers.values()}) != 1:
         raise ValueError(f"--a and --b must be students of one teacher (their records name {teachers}); valid: two "
                          "checkpoints written by `python -m training.distill` from the same --teacher")
     return a, b, teachers[str(a_path)]
@@ -52,9 +53,9 @@ def interpolate(a_path: Path, b_path: Path, alpha: float, out: Path, checked=Non
     a.load_state_dict(mixed)
     keep = ("w", "steps", "labels", "init", "val_jacobi_passes", "git_rev")
     record = {"kind": "student", "objective": "weight interpolation (1 - alpha) A + alpha B of two students",
-              "teacher": teacher, "alpha": alpha, "a": str(a_path), "b": str(b_path),
+              "teacher": teacher, "alpha": alpha, "a": recorded_path(a_path), "b": recorded_path(b_path),
               "a_record": {k: acfg["record"].get(k) for k in keep},
-              "b_record": {k: bcfg["record"].get(k) for k in keep}, "git_rev": git_rev()}
+              "b_record": {k: bcfg["record"].get(k) for k in keep}, "git_rev": git_revision()}
     save_checkpoint(out, a, atok, itok, record)
     return record
 
@@ -69,9 +70,8 @@ def main(argv=None):
                     help="share of B, in [0, 1]")
     ap.add_argument("--out", required=True, help="checkpoint folder to write")
     a = ap.parse_args(argv)
-    from training.checks import known_suite
     known_suite(a.suite)
-    paths = teacher_folder(a.suite, a.a), teacher_folder(a.suite, a.b), a.alpha, Path(a.out)
+    paths = checkpoint_path(a.suite, a.a), checkpoint_path(a.suite, a.b), a.alpha, Path(a.out)
     with refusing():            # CheckpointError is a ValueError too
         checked = check_interpolate(*paths, suite=a.suite)
     rec = interpolate(*paths, checked=checked)

@@ -2,6 +2,8 @@
 
 Deterministic for a seed and thread count. Writes the checkpoint (safetensors + config.json with tokenizer and
 normalisation statistics and the training record) and, every --save-every steps, a resumable training state.
+`main` is its steps in order: parse, settings (every option, path and file checked before any work), load_data,
+build (model, references, optimiser; a resumed state), train_steps, record.
 """
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +21,20 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.cli import Parser, Refused, command, int_at_least, number_in, refusing
-
-from models.checkpoint import save_checkpoint
-from models.prefix import IMAGE_KEYS, action_tokens, to_prefix
-from training.data import load_samples, object_stats, random_shift, render_record
+from common.files import atomic_path
+from common.provenance import git_revision
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.compose import with_perception
 from models.device import add_device_args, check_device
+from models.hf import HFConfig, HFTokenModel
+from models.perception import load_perception
+from models.prefix import IMAGE_KEYS, action_tokens, to_prefix
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from models.transformer import ModelConfig, TokenModel
+from suites import get_suite
+from training.aux_objects import ObjectProbe
+from training.checks import check_train, resume_state
+from training.data import load_samples, object_stats, random_shift, render_record, split_demos
 
 # Per-suite defaults: what the policy perceives and the model size (small enough to train on 2 CPU cores).
 SUITE_DEFAULTS = {
@@ -48,14 +58,6 @@ SUITE_CONFIGS = {
     ("libero_long", "objects"): dict(obs_keys=("objects", "proprio"), steps=10000, batch=128, lr=1e-3,
                                      out="teacher_objects"),
 }
-
-
-def git_rev() -> str:
-    import subprocess
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except Exception:  # noqa: BLE001
-        return "unknown"
 
 
 ARCHS = ("ours", "llama", "qwen2", "gpt2")   # ours: models/transformer.py; the others: models/hf.py
@@ -84,7 +86,6 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
 def make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout, arch):
     """A `transformers` LM of family `arch` from scratch, our teacher's size: the same width, depth and heads, and
     a SwiGLU width of 2 d (3 matrices of d x 2d: the parameters of our 2 of d x 3d)."""
-    from models.hf import HFConfig, HFTokenModel
     check_hf_obs(arch, obs_keys)
     cfg = HFConfig(family=arch, action_dim=samples["actions"].shape[-1], chunk=chunk, instr_len=instr_len,
                    state_dim=samples["state"].shape[1] if "state" in obs_keys else 0,
@@ -115,12 +116,6 @@ def _normalised(model, samples, obs_keys):
     return model
 
 
-def split_demos(n_demos: int, val_share: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    return rng.permutation(n_demos)[: max(1, int(round(val_share * n_demos)))] if val_share > 0 else np.array([], int)
-
-
-@torch.no_grad()
 @torch.no_grad()
 def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512) -> dict:
     model.eval()
@@ -137,8 +132,7 @@ def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: in
     return {"loss": loss / n, "token_acc": acc / n}
 
 
-@command
-def main(argv=None):
+def parse(argv) -> argparse.Namespace:
     ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", required=True)
     ap.add_argument("--data", help="demos HDF5, or comma-separated files (default data/<suite>_demos.hdf5)")
@@ -186,32 +180,25 @@ def main(argv=None):
     ap.add_argument("--arch", default="ours", help=f"the network: {' | '.join(ARCHS)} (ours: models/transformer.py; "
                                                    "the others a `transformers` LM of that family, models/hf.py)")
     add_device_args(ap, "training")
-    a = ap.parse_args(argv)
-    try:   # weights stay float32; bfloat16 / float16 run the forward under autocast (mixed precision)
-        device, amp_dtype = check_device(a.device, a.dtype)
-        if a.arch not in ARCHS:
-            raise ValueError(f"--arch {a.arch!r} is unknown; valid: {', '.join(ARCHS)}")
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+    return ap.parse_args(argv)
 
-    from suites import get_suite
-    from training.checks import check_train
-    with refusing():
-        suite = get_suite(a.suite)
+
+def training_config(a) -> tuple[dict, str]:
+    """The suite's defaults with --config's changes and every option given -> (config, default checkpoint folder
+    name). An option joins the config only when set, so that the training states of older runs still resume."""
     if a.suite not in SUITE_DEFAULTS:
-        raise SystemExit(f"no training defaults for suite {a.suite!r}; valid: {', '.join(SUITE_DEFAULTS)}")
+        raise Refused(f"no training defaults for suite {a.suite!r}", ", ".join(SUITE_DEFAULTS))
     d = dict(SUITE_DEFAULTS[a.suite])
     default_out = "teacher"
     if a.config:
         if (a.suite, a.config) not in SUITE_CONFIGS:
             valid = [c for s, c in SUITE_CONFIGS if s == a.suite]
-            raise SystemExit(f"no config {a.config!r} for suite {a.suite!r}; valid: {', '.join(valid) or 'none here: omit --config'}")
+            raise Refused(f"no config {a.config!r} for suite {a.suite!r}",
+                          ", ".join(valid) or "none here: omit --config")
         d.update(SUITE_CONFIGS[(a.suite, a.config)])
         default_out = d.pop("out")
-    for k in ("steps", "batch", "lr"):
-        if getattr(a, k) is not None:
-            d[k] = getattr(a, k)
-    for k, ak in (("d_model", "d_model"), ("n_layers", "layers"), ("n_heads", "heads")):
+    for k, ak in (("steps", "steps"), ("batch", "batch"), ("lr", "lr"), ("d_model", "d_model"),
+                  ("n_layers", "layers"), ("n_heads", "heads")):
         if getattr(a, ak) is not None:
             d[k] = getattr(a, ak)
     if a.obs:
@@ -220,19 +207,15 @@ def main(argv=None):
         d["state_encoder"] = a.state_encoder
     with refusing():
         check_hf_obs(a.arch, d["obs_keys"])
-    for k in ("image_encoder", "patch", "aug_shift", "aux_objects"):   # in the record only when set: older states resume
+    for k in ("image_encoder", "patch", "aug_shift", "aux_objects"):
         if getattr(a, k) is not None:
             if "image" not in d["obs_keys"]:
                 raise Refused(f"--{k.replace('_', '-')} needs the camera (this run perceives "
                               f"{','.join(d['obs_keys'])})", "--obs with image")
             d[k] = getattr(a, k)
-    stage = None
     if a.perceive:
         if "objects" not in d["obs_keys"]:
             raise Refused("--perceive fills the object rows, and this run reads none", "--obs with objects")
-        from models.perception import load_perception
-        with refusing("--perceive: "):
-            stage = load_perception(a.perceive)
         d["perceive"] = str(a.perceive)
     if a.keep is not None:
         if not a.init:
@@ -240,144 +223,247 @@ def main(argv=None):
         d["keep"] = a.keep
     if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    data_path = a.data or f"data/{a.suite}_demos.hdf5"   # one file or comma-separated files
-    out = Path(a.out or f"models/checkpoints/{a.suite}/{default_out}")
-    state_path = Path(a.state or f"runs/train/{a.suite}_{out.name}.pt")
-    check_train(a, d["obs_keys"], data_path, out, state_path)    # every path and option, before any work
-    torch.manual_seed(a.seed)
-
-    instr_tok = InstructionTokenizer(max_len=d["instr_len"])
-    aux = d.get("aux_objects")
-    # the probe's target is read from the demonstrations beside the model's own perception keys
-    load_keys = tuple(d["obs_keys"]) + (("objects",) if aux and "objects" not in d["obs_keys"] else ())
-    if stage is not None:      # its frames are loaded beside the model's keys, for the stage to read
-        load_keys += tuple(k for k in IMAGE_KEYS if k not in load_keys)
-    try:
-        data, n_demos = load_samples(data_path, d["chunk"], instr_tok, load_keys)
-    except KeyError as e:
-        raise Refused(f"--data {data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
-                      "with --aux-objects)") from None
-    render = render_record(data_path) if set(IMAGE_KEYS) & set(load_keys) else None
-    val_demos = split_demos(n_demos, a.val_share, a.seed)
-    is_val = np.isin(data["demo"], val_demos)
-    train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
-    action_tok = ActionTokenizer.fit(data["actions"][train_idx].reshape(-1, data["actions"].shape[-1]),
-                                     binary_dims=suite.binary_action_dims)
     if a.arch != "ours":
         d["arch"] = a.arch          # in the hyper record: a resume with another --arch is refused
     if a.dtype != "float32":
         d["dtype"] = a.dtype        # mixed precision changes the result: part of the record too
+    return d, default_out
+
+
+@dataclass
+class Settings:
+    """What this run trains and where, every part checked before any work."""
+    suite: object
+    config: dict                # SUITE_DEFAULTS with --config and the options applied (training_config)
+    hyper: dict                 # the config as the record and the training state keep it: a resume must match it
+    data_path: str              # one file or comma-separated files
+    out: Path
+    state_path: Path
+    device: torch.device
+    amp_dtype: torch.dtype      # weights stay float32; bfloat16 / float16 run the forward under autocast
+    stage: nn.Module | None     # --perceive's perception stage, frozen inside the policy
+
+
+def settings(a) -> Settings:
+    """Every option, path and file of the run checked (training.checks), before anything is loaded or written."""
+    with refusing():
+        device, amp_dtype = check_device(a.device, a.dtype)
+        suite = get_suite(a.suite)
+    if a.arch not in ARCHS:
+        raise Refused(f"--arch {a.arch!r} is unknown", ", ".join(ARCHS))
+    d, default_out = training_config(a)
+    stage = None
+    if a.perceive:
+        with refusing("--perceive: "):
+            stage = load_perception(a.perceive)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    data_path = a.data or f"data/{a.suite}_demos.hdf5"
+    out = Path(a.out or f"models/checkpoints/{a.suite}/{default_out}")
+    state_path = Path(a.state or f"runs/train/{a.suite}_{out.name}.pt")
+    check_train(a, d["obs_keys"], data_path, out, state_path)    # every path and option, before any work
+    hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    if a.init:
+        hyper["init"] = str(a.init)
+    return Settings(suite, d, hyper, data_path, out, state_path, device, amp_dtype, stage)
+
+
+@dataclass
+class TrainData:
+    """The demonstrations as samples (training.data), split by demonstration into training and validation."""
+    samples: dict
+    n_demos: int
+    val_demos: np.ndarray
+    train_idx: np.ndarray
+    val_idx: np.ndarray
+    instr_tok: InstructionTokenizer
+    action_tok: ActionTokenizer         # fitted on the training samples' actions
+    render: dict | None                 # how the camera frames were rendered, for the record
+
+
+def load_data(a, s: Settings) -> TrainData:
+    """The demonstrations of --data as samples of the run's perception keys, and the validation split."""
+    d = s.config
+    instr_tok = InstructionTokenizer(max_len=d["instr_len"])
+    # the probe's target is read from the demonstrations beside the model's own perception keys
+    load_keys = tuple(d["obs_keys"]) + (("objects",) if d.get("aux_objects") and "objects" not in d["obs_keys"]
+                                        else ())
+    if s.stage is not None:      # its frames are loaded beside the model's keys, for the stage to read
+        load_keys += tuple(k for k in IMAGE_KEYS if k not in load_keys)
     try:
+        samples, n_demos = load_samples(s.data_path, d["chunk"], instr_tok, load_keys)
+    except KeyError as e:
+        raise Refused(f"--data {s.data_path}: {e.args[0]}", "demonstrations holding every --obs key (and objects "
+                      "with --aux-objects)") from None
+    render = render_record(s.data_path) if set(IMAGE_KEYS) & set(load_keys) else None
+    val_demos = split_demos(n_demos, a.val_share, a.seed)
+    is_val = np.isin(samples["demo"], val_demos)
+    train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
+    action_tok = ActionTokenizer.fit(samples["actions"][train_idx].reshape(-1, samples["actions"].shape[-1]),
+                                     binary_dims=s.suite.binary_action_dims)
+    return TrainData(samples, n_demos, val_demos, train_idx, val_idx, instr_tok, action_tok, render)
+
+
+@dataclass
+class Run:
+    """The model and what steps it. `trained` is what the optimiser steps and the training state saves: the
+    policy, and the probe when there is one."""
+    model: nn.Module
+    trained: nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler
+    gen: torch.Generator                # the batches, dropout of prev_action and the frames' shifts draw from it
+    scaler: torch.amp.GradScaler
+    action_tok: ActionTokenizer         # the training data's, or --init's (so its weights keep meaning its bins)
+    tokens: torch.Tensor                # every sample's action tokens
+    ref: nn.Module | None               # --keep: the --init policy as it was, frozen
+    probe: ObjectProbe | None           # --aux-objects
+    init_record: dict | None
+    history: list = field(default_factory=list)
+    start: int = 0
+    t0: float = field(default_factory=time.time)
+
+
+def build(a, s: Settings, data: TrainData) -> Run:
+    """The model (initialised from the torch seed, or --init's weights), its references and the optimiser; with
+    --resume, all of them as the training state left them."""
+    d, samples, dev = s.config, data.samples, s.device
+    with refusing():
         # the training split's statistics normalise the model's inputs; frames give only their size (no copy of them)
-        model = make_model(suite, {k: data[k][:1] if k in IMAGE_KEYS else data[k][train_idx] for k in data},
+        model = make_model(s.suite, {k: samples[k][:1] if k in IMAGE_KEYS else samples[k][data.train_idx]
+                                     for k in samples},
                            d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
                            arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8))
-        if stage is not None:
-            from models.perception import with_perception
-            model = with_perception(model, stage, instr_tok)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-    init_record = None
+        if s.stage is not None:
+            model = with_perception(model, s.stage, data.instr_tok)
+    action_tok, init_record = data.action_tok, None
     if a.init:
         action_tok, init_record = warm_start(model, a.init, a.suite)
-    tokens = action_tokens(action_tok, data["actions"])
+    tokens = action_tokens(action_tok, samples["actions"])
     ref = None
-    if d.get("keep"):       # the --init policy as it was, frozen: the KL term's reference
-        from models.checkpoint import load_checkpoint
-        ref = load_checkpoint(a.init, suite=a.suite)[0].to(device).eval().requires_grad_(False)
+    if d.get("keep"):
+        ref = load_checkpoint(a.init, suite=a.suite)[0].to(dev).eval().requires_grad_(False)
     probe = None
-    if aux:                 # made after the model, so the model's initial weights do not depend on it
-        from training.aux_objects import ObjectProbe
+    if d.get("aux_objects"):     # made after the model, so the model's initial weights do not depend on it
         with refusing("--aux-objects: "):
-            probe = ObjectProbe.fit(d["d_model"], data["objects"][train_idx]).to(device).train()
-    # what the training state saves and the optimiser steps: the policy, and the probe when there is one
+            probe = ObjectProbe.fit(d["d_model"], samples["objects"][data.train_idx]).to(dev).train()
     trained = nn.ModuleDict({"policy": model, "probe": probe}) if probe is not None else model
-    model.to(device).train()
+    model.to(dev).train()
     opt = torch.optim.AdamW(trained.parameters(), lr=d["lr"], weight_decay=0.01)
     # capped below 0.5 as in distill: at 1 or 2 steps 2 / steps leaves OneCycleLR an empty phase (division by zero)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=d["lr"], total_steps=d["steps"],
                                                 pct_start=min(0.45, max(0.05, 2.0 / d["steps"])))
     g = torch.Generator().manual_seed(a.seed)
     # float16 gradients underflow without loss scaling (CUDA); a disabled scaler is a no-op
-    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16 and device.type == "cuda")
-    print(f"{n_demos} demos, {len(train_idx)} train / {len(val_idx)} val samples, "
+    scaler = torch.amp.GradScaler(dev.type, enabled=s.amp_dtype == torch.float16 and dev.type == "cuda")
+    print(f"{data.n_demos} demos, {len(data.train_idx)} train / {len(data.val_idx)} val samples, "
           f"{model.n_params() / 1e6:.2f} M parameters, n={model.tokens_per_chunk} tokens/chunk, "
           f"torch threads {torch.get_num_threads()}, arch {a.arch}, {a.device} {a.dtype}")
-    hyper = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
-    if a.init:
-        hyper["init"] = str(a.init)
-    t0, history, start = time.time(), [], 0
+    run = Run(model, trained, opt, sched, g, scaler, action_tok, tokens, ref, probe, init_record)
     if a.resume:
-        start, history, elapsed = load_train_state(state_path, trained, opt, sched, g, hyper, a.seed)
-        t0 -= elapsed
-        print(f"resumed from {state_path} at step {start}")
+        run.start, run.history, elapsed = load_train_state(s.state_path, trained, opt, sched, g, s.hyper, a.seed)
+        run.t0 -= elapsed
+        print(f"resumed from {s.state_path} at step {run.start}")
+    return run
 
-    def record(partial: bool) -> dict:
-        return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)"
-                + (f" + {d['keep']:g} x KL(--init || policy)" if d.get("keep") else ""),
-                "data": str(data_path),
-                "n_demos": n_demos, "val_share": a.val_share, "val_demos": val_demos.tolist(), "seed": a.seed,
-                "git_rev": git_rev(),
-                "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - t0, 1),
-                "hyper": hyper, "history": history,
-                **({"init_from": init_record} if init_record else {}),
-                **({"render": render} if render else {}),
-                **({"partial": f"step {history[-1]['step'] if history else 0} of {d['steps']}"} if partial else {})}
 
-    bar = tqdm(range(start, d["steps"]), desc=f"train {a.suite}", mininterval=2, initial=start, total=d["steps"])
+def draw_batch(d: dict, data: TrainData, g: torch.Generator) -> tuple[dict, np.ndarray]:
+    """A batch of training samples drawn from `g`, with --prev-action-dropout and --aug-shift applied."""
+    b = data.train_idx[torch.randint(len(data.train_idx), (d["batch"],), generator=g).numpy()]
+    batch = {k: data.samples[k][b] for k in data.samples if k not in ("task", "demo")}
+    if d.get("prev_action_dropout") and "prev_action" in batch:
+        # zero the previous action of some samples (zeros = "not known", as at an episode's start), so the
+        # policy cannot lean on it alone: without this it copies a near-zero previous action back into the
+        # episode-start action and stalls (measured on the LIBERO-Long-like object-state teacher)
+        drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
+        batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
+    if d.get("aug_shift"):
+        for k in IMAGE_KEYS:
+            if k in batch:
+                batch[k] = random_shift(batch[k], d["aug_shift"], g)
+    return batch, b
+
+
+def step_losses(s: Settings, run: Run, pre: dict, tb: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """-> (the loss to step: AR cross-entropy + the --aux-objects and --keep terms, {name: each term})."""
+    with torch.autocast(s.device.type, dtype=s.amp_dtype, enabled=s.amp_dtype != torch.float32):
+        if run.probe is not None:
+            logits, perception = run.model.forward_train(pre, tb, hidden=True)
+            aux_loss = run.probe.loss(perception.float(), pre["objects"])
+        else:
+            logits = run.model.forward_train(pre, tb)
+    loss = F.cross_entropy(logits.float().flatten(0, 1), tb.flatten())
+    terms = {"train_loss": loss}
+    if run.probe is not None:
+        loss = loss + s.config["aux_objects"] * aux_loss
+        terms["aux_objects_loss"] = aux_loss
+    if run.ref is not None:
+        keep_kl = keep_divergence(run.ref, pre, tb, logits)
+        loss = loss + s.config["keep"] * keep_kl
+        terms["keep_kl"] = keep_kl
+    return loss, terms
+
+
+def optimise(run: Run, loss: torch.Tensor) -> None:
+    run.opt.zero_grad(set_to_none=True)
+    run.scaler.scale(loss).backward()
+    run.scaler.unscale_(run.opt)
+    torch.nn.utils.clip_grad_norm_(run.trained.parameters(), 1.0)
+    run.scaler.step(run.opt)
+    run.scaler.update()
+    run.sched.step()
+
+
+def train_steps(a, s: Settings, data: TrainData, run: Run) -> None:
+    """From run.start to the last step: the validation losses every --eval-every steps into run.history, the
+    checkpoint so far (marked partial) and the training state every --save-every steps."""
+    steps = s.config["steps"]
+    bar = tqdm(range(run.start, steps), desc=f"train {a.suite}", mininterval=2, initial=run.start, total=steps)
     for step in bar:
-        b = train_idx[torch.randint(len(train_idx), (d["batch"],), generator=g).numpy()]
-        batch = {k: data[k][b] for k in data if k not in ("task", "demo")}
-        if d.get("prev_action_dropout") and "prev_action" in batch:
-            # zero the previous action of some samples (zeros = "not known", as at an episode's start), so the
-            # policy cannot lean on it alone: without this it copies a near-zero previous action back into the
-            # episode-start action and stalls (measured on the LIBERO-Long-like object-state teacher)
-            drop = torch.rand(len(b), generator=g).numpy() < d["prev_action_dropout"]
-            batch["prev_action"] = np.where(drop[:, None], 0.0, batch["prev_action"]).astype(np.float32)
-        if d.get("aug_shift"):
-            for k in IMAGE_KEYS:
-                if k in batch:
-                    batch[k] = random_shift(batch[k], d["aug_shift"], g)
-        tb = tokens[b].to(device)
-        pre = to_prefix(batch, device)
-        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype != torch.float32):
-            if probe is not None:
-                logits, perception = model.forward_train(pre, tb, hidden=True)
-                aux_loss = probe.loss(perception.float(), pre["objects"])
-            else:
-                logits = model.forward_train(pre, tb)
-        loss = F.cross_entropy(logits.float().flatten(0, 1), tb.flatten())
-        bc_loss = loss
-        if probe is not None:
-            loss = loss + aux * aux_loss
-        if ref is not None:
-            keep_kl = keep_divergence(ref, pre, tb, logits)
-            loss = loss + d["keep"] * keep_kl
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
-        scaler.step(opt)
-        scaler.update()
-        sched.step()
+        batch, b = draw_batch(s.config, data, run.gen)
+        tb = run.tokens[b].to(s.device)
+        loss, terms = step_losses(s, run, to_prefix(batch, s.device), tb)
+        optimise(run, loss)
         bar.set_postfix(loss=f"{loss.item():.3f}")
-        if (step + 1) % a.eval_every == 0 or step + 1 == d["steps"]:
-            ev = evaluate(model, data, tokens, val_idx) if len(val_idx) else {}
-            history.append({"step": step + 1, "train_loss": bc_loss.item(),
-                            **({"aux_objects_loss": aux_loss.item()} if probe is not None else {}),
-                            **({"keep_kl": keep_kl.item()} if ref is not None else {}),
-                            **{f"val_{k}": v for k, v in ev.items()}, "wall_s": round(time.time() - t0, 1)})
-            tqdm.write(json.dumps(history[-1]))
-        if a.save_every and (step + 1) % a.save_every == 0 and step + 1 < d["steps"]:
-            save_checkpoint(out, model.eval(), action_tok, instr_tok, record(partial=True))
-            model.train()
-            save_train_state(state_path, step + 1, trained, opt, sched, g, hyper, a.seed, history, time.time() - t0)
-    rec = record(partial=False)
-    save_checkpoint(out, model.eval(), action_tok, instr_tok, rec)
-    print(f"saved {out} after {rec['train_wall_s']} s")
+        if (step + 1) % a.eval_every == 0 or step + 1 == steps:
+            ev = evaluate(run.model, data.samples, run.tokens, data.val_idx) if len(data.val_idx) else {}
+            run.history.append({"step": step + 1, **{k: v.item() for k, v in terms.items()},
+                                **{f"val_{k}": v for k, v in ev.items()}, "wall_s": round(time.time() - run.t0, 1)})
+            tqdm.write(json.dumps(run.history[-1]))
+        if a.save_every and (step + 1) % a.save_every == 0 and step + 1 < steps:
+            save_checkpoint(s.out, run.model.eval(), run.action_tok, data.instr_tok, record(a, s, data, run, True))
+            run.model.train()
+            save_train_state(s.state_path, step + 1, run.trained, run.opt, run.sched, run.gen, s.hyper, a.seed,
+                             run.history, time.time() - run.t0)
+
+
+def record(a, s: Settings, data: TrainData, run: Run, partial: bool) -> dict:
+    """The training record the checkpoint keeps (config.json's "record")."""
+    keep, history = s.config.get("keep"), run.history
+    return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)"
+            + (f" + {keep:g} x KL(--init || policy)" if keep else ""),
+            "data": str(s.data_path),
+            "n_demos": data.n_demos, "val_share": a.val_share, "val_demos": data.val_demos.tolist(), "seed": a.seed,
+            "git_rev": git_revision(),
+            "torch_threads": torch.get_num_threads(), "train_wall_s": round(time.time() - run.t0, 1),
+            "hyper": s.hyper, "history": history,
+            **({"init_from": run.init_record} if run.init_record else {}),
+            **({"render": data.render} if data.render else {}),
+            **({"partial": f"step {history[-1]['step'] if history else 0} of {s.config['steps']}"} if partial else {})}
+
+
+@command
+def main(argv=None):
+    a = parse(argv)
+    s = settings(a)                 # every option, path and file checked: a refusal writes nothing
+    torch.manual_seed(a.seed)       # the model's initialisation and its dropout draw from here
+    data = load_data(a, s)
+    run = build(a, s, data)
+    train_steps(a, s, data, run)
+    rec = record(a, s, data, run, partial=False)
+    save_checkpoint(s.out, run.model.eval(), run.action_tok, data.instr_tok, rec)
+    print(f"saved {s.out} after {rec['train_wall_s']} s")
     return 0
 
 
@@ -393,17 +479,16 @@ def keep_divergence(ref, prefix: dict, tokens: torch.Tensor, logits: torch.Tenso
 def warm_start(model, path, suite: str):
     """Copy a checkpoint's weights and normalisation into `model` (built for this run's data); -> (its action
     tokenizer, a short record of it). The tokenizer is kept so the weights keep meaning the same bins."""
-    from models.checkpoint import load_checkpoint
     init, atok, _, cfg = load_checkpoint(path, suite=suite)
     want, have = model.cfg.to_dict(), init.cfg.to_dict()
     diff = {k: (have[k], want[k]) for k in want if want[k] != have[k]}
     # the one change allowed: cameras added to a policy that had none (its image tokens join the prefix)
     adds_cameras = bool(diff) and set(diff) <= set(CAMERA_FIELDS) and not (have["image_size"] or have["wrist_size"])
     if diff and not adds_cameras:
-        raise SystemExit(f"--init {path}: its model config differs from this run's: "
-                         + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items())
-                         + "; valid: a checkpoint of this run's model config (flags and data as it was trained), "
-                         "or one without cameras when this run adds them")
+        raise Refused(f"--init {path}: its model config differs from this run's: "
+                      + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items()),
+                      "a checkpoint of this run's model config (flags and data as it was trained), "
+                      "or one without cameras when this run adds them")
     if adds_cameras:
         add_cameras(model, init)
     else:
@@ -442,24 +527,24 @@ def add_cameras(model, init) -> None:
 def save_train_state(path: Path, step, model, opt, sched, gen, hyper, seed, history, elapsed):
     """Everything needed to continue bit-for-bit: weights, optimiser, schedule, both RNG streams, history."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save({"step": step, "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "hyper": hyper, "seed": seed,
-                "history": history, "elapsed": elapsed}, tmp)
-    tmp.replace(path)                       # atomic: an interrupt never leaves a half-written state
+    with atomic_path(path) as tmp:          # an interrupt never leaves a half-written state
+        torch.save({"step": step, "model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                    "gen": gen.get_state(), "torch_rng": torch.get_rng_state(), "hyper": hyper, "seed": seed,
+                    "history": history, "elapsed": elapsed}, tmp)
 
 
 def load_train_state(path: Path, model, opt, sched, gen, hyper, seed):
-    from training.checks import resume_state
+    """The training state save_train_state wrote, into these objects, when it was written with these settings.
+    -> (step, history, elapsed seconds)"""
     resume_state(path)
     try:
         st = torch.load(path, weights_only=False)
-    except Exception as e:  # noqa: BLE001
-        raise SystemExit(f"--resume: training state {path} is unreadable ({e}); valid: a state torch.save wrote "
-                         "(delete this one to start over)")
+    except Exception as e:  # noqa: BLE001  (torch.load raises many types for a damaged file)
+        raise Refused(f"--resume: training state {path} is unreadable ({e})",
+                      "a state torch.save wrote (delete this one to start over)") from None
     if st["hyper"] != hyper or st["seed"] != seed:
-        raise SystemExit(f"--resume: {path} was written with other settings (hyper {st['hyper']}, seed {st['seed']}); "
-                         f"now hyper {hyper}, seed {seed}; valid: the settings of the interrupted run, or no --resume")
+        raise Refused(f"--resume: {path} was written with other settings (hyper {st['hyper']}, seed {st['seed']}); "
+                      f"now hyper {hyper}, seed {seed}", "the settings of the interrupted run, or no --resume")
     model.load_state_dict(st["model"])
     opt.load_state_dict(st["opt"])
     sched.load_state_dict(st["sched"])

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from common.provenance import environment
-from bench.methods import checkpoint_path
+from models.checkpoint import checkpoint_path
 from bench.tools.regress import _batches, load_prefixes, with_instruction_kv
 from decoders import get_decoder
 from models.checkpoint import load_checkpoint

@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from decoders.jacobi import decode_jacobi
-from models.checkpoint import load_checkpoint
+from models.checkpoint import checkpoint_path, load_checkpoint
 from training.data import build_samples
-from training.distill import _prefix_batch, split_samples, teacher_folder
-from suites.collect import load_demos
+from suites.demos import load_demos
+from training.distill import _prefix_batch, split_samples
 
 
 @torch.no_grad()
@@ -48,7 +48,7 @@ def main(argv=None):
     ap.add_argument("models", nargs="+", help="checkpoint folders or names shipped for the suite")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
-    paths = [teacher_folder(a.suite, m) for m in a.models]
+    paths = [checkpoint_path(a.suite, m) for m in a.models]
     first, _, itok, cfg = load_checkpoint(paths[0], suite=a.suite)
     rec = cfg["record"]
     if "val_demos" not in rec:

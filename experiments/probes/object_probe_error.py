@@ -16,7 +16,7 @@ import torch
 from training.aux_objects import ObjectProbe
 from models.checkpoint import load_checkpoint
 from models.prefix import to_prefix
-from suites.collect import load_demos
+from suites.demos import load_demos
 
 ck, state = sys.argv[1], sys.argv[2]
 n_demos = int(sys.argv[3]) if len(sys.argv) > 3 else 12

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from models.checkpoint import load_checkpoint
+from models.checkpoint import checkpoint_path, load_checkpoint
 from training.data import build_samples
-from training.distill import load_trajectories, teacher_folder
-from suites.collect import load_demos
+from suites.demos import load_demos
+from training.distill import load_trajectories
 
 
 def main(argv=None):
@@ -35,7 +35,7 @@ def main(argv=None):
     if len(files) != len(names):
         raise SystemExit(f"error: {len(files)} data files but {len(names)} source names; give one name per file")
     traj = load_trajectories(Path(a.traj))
-    _, _, itok, cfg = load_checkpoint(teacher_folder(a.suite, a.teacher), suite=a.suite)
+    _, _, itok, cfg = load_checkpoint(checkpoint_path(a.suite, a.teacher), suite=a.suite)
     per_file = [load_demos(f) for f in files]                          # demo ids run on across the files
     counts = [len(d) for d in per_file]
     data = build_samples([d for ds in per_file for d in ds], cfg["model"]["chunk"], itok,

@@ -15,7 +15,7 @@ import torch
 
 from bench.execution.policy import TokenPolicy
 from models.checkpoint import load_checkpoint
-from suites.collect import load_demos
+from suites.demos import load_demos
 
 SETTINGS = [("ar", {}), ("token_reuse", {"exact": True}), ("token_reuse", {"threshold": 0.0}),
             ("token_reuse", {"threshold": 2.0}), ("token_reuse", {"threshold": 8.0})]

@@ -224,11 +224,12 @@ def test_every_table_label_parses_back_to_its_method():
 def test_student_rows_sit_beside_the_teacher_the_student_came_from(tmp_path, monkeypatch):
     import json
     import bench.methods as methods
+    import models.checkpoint
     for name in ("teacher", "teacher_state", "student"):
         (tmp_path / "suiteX" / name).mkdir(parents=True)
     (tmp_path / "suiteX" / "student" / "config.json").write_text(
         json.dumps({"record": {"teacher": "models/checkpoints/suiteX/teacher_state"}}))
-    monkeypatch.setattr(methods, "CHECKPOINTS", tmp_path)
+    monkeypatch.setattr(models.checkpoint, "SHIPPED", tmp_path)
     assert methods.student_teacher("suiteX") == "teacher_state"
     t7 = methods.preset("table7", "suiteX")
     assert [m.model for m in t7] == ["teacher_state"] * 9 + ["student"] * 8 and t7[0].decoder == "ar"

@@ -11,7 +11,8 @@ import pytest
 pytest.importorskip("metaworld")
 
 from suites import get_suite  # noqa: E402
-from suites.collect import collect, load_demos, stats_path  # noqa: E402
+from suites.collect import collect, stats_path  # noqa: E402
+from suites.demos import load_demos  # noqa: E402
 
 MT10 = ["reach", "push", "pick-place", "door-open", "drawer-open", "drawer-close", "button-press-topdown",
         "peg-insert-side", "window-open", "window-close"]

@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("robosuite")
 
 from training.dagger import dagger, drive_episode, relabel
-from suites.collect import load_demos
+from suites.demos import load_demos
 from suites.libero_long import make_suite
 
 SUITE = make_suite()

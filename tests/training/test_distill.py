@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from models.checkpoint import save_checkpoint
+from common.cli import Refused
+from models.checkpoint import SHIPPED, checkpoint_path, recorded_path, save_checkpoint
 from training.distill import (TrajectoryFileError, collect_trajectories, consistency_loss, fused_states,
-                            load_trajectories, mean_jacobi_passes, mixed_labels, teacher_folder, train_student,
-                            with_student_states)
+                              load_trajectories, mean_jacobi_passes, mixed_labels, train_student, with_student_states)
 from models.synthetic import random_model, random_prefix
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 
@@ -200,15 +200,19 @@ def test_student_training_resumes_bit_for_bit(teacher, tmp_path):
     train_student(path, tmp_path / "resumed", resume=True, **kw)
     a, b = load_file(str(tmp_path / "full/model.safetensors")), load_file(str(tmp_path / "resumed/model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    with pytest.raises(SystemExit, match="other settings"):
+    with pytest.raises(Refused, match="other settings"):
         train_student(path, tmp_path / "x", resume=True, **{**kw, "w": 10.0})
 
 
 def test_teacher_is_a_folder_or_a_shipped_name(tmp_path):
-    assert teacher_folder("metaworld", str(tmp_path)) == tmp_path
-    assert str(teacher_folder("libero_long", "teacher_objects")) == "models/checkpoints/libero_long/teacher"  # former name
-    assert str(teacher_folder("libero_long", "student_seed")) == "models/checkpoints/libero_long/student"
-    assert str(teacher_folder("metaworld", "teacher")) == "models/checkpoints/metaworld/teacher"
+    assert checkpoint_path("metaworld", str(tmp_path)) == tmp_path
+    assert checkpoint_path("libero_long", "teacher_objects") == SHIPPED / "libero_long" / "teacher"   # former name
+    assert checkpoint_path("libero_long", "student_seed") == SHIPPED / "libero_long" / "student"
+    assert checkpoint_path("metaworld", "teacher") == SHIPPED / "metaworld" / "teacher"
+    assert checkpoint_path("metaworld", "no_such") == SHIPPED / "metaworld" / "no_such"    # where it was looked for
+    # records name a shipped checkpoint the same way on every clone, any other folder as given
+    assert recorded_path(checkpoint_path("libero_long", "teacher_objects")) == "models/checkpoints/libero_long/teacher"
+    assert recorded_path(tmp_path) == str(tmp_path)
 
 
 def test_interpolated_student_lies_between_its_endpoints(teacher, tmp_path):

@@ -2,11 +2,14 @@
 reading demos split over several files (collections run in parallel on disjoint task sets)."""
 import json
 
+import numpy as np
 import pytest
 from safetensors.torch import load_file
 
+import h5py
 from training import train
-from suites.collect import collect, load_demos
+from suites.collect import collect
+from suites.demos import load_demos
 
 TINY = ["--d-model", "32", "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "6", "--eval-every", "3",
         "--threads", "1"]
@@ -198,3 +201,72 @@ def test_keep_holds_the_policy_near_its_init_and_needs_one(demo_files, tmp_path,
         own = ref.forward_train(pre, tok)
     assert train.keep_divergence(ref, pre, tok, own).abs() < 1e-5
     assert train.keep_divergence(ref, pre, tok, own + torch.randn_like(own)) > 1e-3
+
+
+# What the code before issue 44 split training.train.main into steps gave for these runs on synthetic_demos (its
+# history's losses and the sum of |weights|): the split must train bit for bit as it did. A change in the order the
+# run draws from its random streams (initialisation, batches, prev_action dropout, frame shifts, the probe) moves
+# every number; another torch or numpy build moves them by float rounding only, well inside the tolerance.
+REFERENCE = {
+    "prev_action": {"abs_sum": 1346.305555845787, "history": [
+        {"step": 3, "train_loss": 5.519009590148926, "val_loss": 5.587606302897135, "val_token_acc": 0.0},
+        {"step": 6, "train_loss": 5.464144229888916, "val_loss": 5.585269165039063, "val_token_acc": 0.0},
+    ]},
+    "camera": {"abs_sum": 1549.864050902147, "history": [
+        {"step": 3, "train_loss": 5.562985420227051, "aux_objects_loss": 0.9731924533843994,
+         "val_loss": 5.550380706787109, "val_token_acc": 0.008928571428571428},
+        {"step": 6, "train_loss": 5.48433256149292, "aux_objects_loss": 1.3164286613464355,
+         "val_loss": 5.548717498779297, "val_token_acc": 0.011160714285714286},
+    ]},
+    "keep": {"abs_sum": 1369.1619764360744, "history": [
+        {"step": 3, "train_loss": 5.392687797546387, "keep_kl": 0.0020588163752108812,
+         "val_loss": 5.5768381754557295, "val_token_acc": 0.004166666666666667},
+        {"step": 6, "train_loss": 5.426060199737549, "keep_kl": 0.006564442999660969, "val_loss": 5.571836344401041,
+         "val_token_acc": 0.008333333333333333},
+    ]},
+}
+PINNED_RUNS = {
+    "prev_action": ["--obs", "state,proprio,prev_action", "--prev-action-dropout", "0.5", "--save-every", "3"],
+    "camera": ["--obs", "image,proprio", "--aug-shift", "2", "--aux-objects", "0.5", "--image-encoder", "conv",
+               "--val-share", "0.34", "--seed", "1"],
+    "keep": ["--obs", "state,proprio,prev_action", "--init", "{prev_action}", "--keep", "1", "--lr", "3e-3"],
+}
+
+
+def synthetic_demos(path, n_demos: int = 6, seed: int = 0):
+    """Demonstrations drawn from numpy's seeded generator alone (its streams are stable across numpy releases), in
+    the demonstration file's layout: state, proprio, a 16 px camera frame and object rows per step."""
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        f.attrs["suite"] = "metaworld"
+        data = f.create_group("data")
+        for i in range(n_demos):
+            T = 12 + i
+            g = data.create_group(f"demo_{i}")
+            obs = g.create_group("obs")
+            obs["state"] = rng.normal(size=(T, 6)).astype(np.float32)
+            obs["proprio"] = rng.normal(size=(T, 3)).astype(np.float32)
+            obs["image"] = rng.integers(0, 256, (T, 16, 16, 3), dtype=np.uint8)
+            objects = rng.normal(size=(T, 2, 5)).astype(np.float32)
+            objects[:, :, 0] = (1, 2)                                    # two occupied slots, kinds 1 and 2
+            obs["objects"] = objects
+            g["actions"] = rng.uniform(-1, 1, (T, 4)).astype(np.float32)
+            g.attrs.update(task=f"t{i % 2}", instruction=f"task {i % 2}", num_samples=T, complete=True)
+    return path
+
+
+@pytest.mark.parametrize("name", list(PINNED_RUNS))
+def test_training_gives_the_weights_the_code_before_the_split_gave(tmp_path, name):
+    data = synthetic_demos(tmp_path / "demos.hdf5")
+    folders = {k: str(tmp_path / k) for k in PINNED_RUNS}
+    for run in ("prev_action", name) if name == "keep" else (name,):     # keep continues prev_action's checkpoint
+        extra = [x.format(**folders) for x in PINNED_RUNS[run]]
+        assert train.main(["--suite", "metaworld", "--data", str(data), *TINY, *extra, "--out", folders[run],
+                           "--state", str(tmp_path / f"{run}.pt")]) == 0
+    rec = json.loads((tmp_path / name / "config.json").read_text())["record"]
+    got = [{k: v for k, v in h.items() if k != "wall_s"} for h in rec["history"]]
+    want = REFERENCE[name]["history"]
+    assert [h.keys() for h in got] == [h.keys() for h in want]
+    assert all(np.allclose(list(g.values()), list(w.values()), rtol=1e-5, atol=1e-7) for g, w in zip(got, want)), got
+    abs_sum = float(sum(v.double().abs().sum() for v in weights(tmp_path / name).values()))
+    assert abs_sum == pytest.approx(REFERENCE[name]["abs_sum"], rel=1e-6)
