@@ -13,6 +13,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from common.paths import ROOT
+from models.hf import HF_FORMAT, HFConfig, load_hf_model, save_hf_checkpoint
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from models.transformer import ModelConfig, TokenModel
 
@@ -26,7 +27,6 @@ class CheckpointError(ValueError):
 def save_checkpoint(path: str | Path, model: TokenModel, action_tok: ActionTokenizer,
                     instr_tok: InstructionTokenizer, record: dict | None = None) -> Path:
     if getattr(model, "is_hf", False):         # a `transformers` LM: its own save_pretrained folder (models/hf.py)
-        from models.hf import save_hf_checkpoint
         return save_hf_checkpoint(path, model, action_tok, instr_tok, record)
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -42,7 +42,6 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
                     dtype=torch.float32, device="cpu", attn: str | None = None):
     """-> (model in eval mode, ActionTokenizer, InstructionTokenizer, config dict). Our format or an HF one
     (models/hf.py: `attn` chooses its attention, e.g. eager for FastV)."""
-    from models.hf import HF_FORMAT
     path = Path(path)
     cfg_file, w_file = path / "config.json", path / "model.safetensors"
     hf = False
@@ -74,7 +73,6 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
         raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}; "
                               "valid: a tokenizer of the model's action_dim")
     if hf:
-        from models.hf import load_hf_model
         try:
             model = load_hf_model(path, cfg["model"], attn=attn)
         except (OSError, ValueError) as e:
@@ -97,7 +95,6 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
 
 
 def _model_config(cfg: dict):
-    from models.hf import HF_FORMAT, HFConfig
     return (HFConfig if cfg["format"] == HF_FORMAT else ModelConfig)(**cfg["model"])
 
 

@@ -26,14 +26,17 @@ from __future__ import annotations
 
 import copy
 import inspect
+import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
 
-from models.tokenizers import N_BINS     # the action bins: the tokenizer's, the last N_BINS ids of the vocabulary
+from models.tokenizers import N_BINS  # the action bins: the tokenizer's, the last N_BINS ids of the vocabulary
 
 FAMILIES = ("llama", "qwen2", "gpt2")
 ACTION_SPACES = ("bins", "vocab")
@@ -102,7 +105,7 @@ class HFConfig:
 
 def lm_config(cfg: HFConfig):
     """The transformers config of an LM built from scratch (random weights; nothing is downloaded)."""
-    import transformers as tf
+    import transformers as tf  # transformers: the optional [hf] extra, imported only where an HF model is used
     common = dict(vocab_size=cfg.lm_vocab, bos_token_id=None, eos_token_id=None, pad_token_id=None)
     if cfg.family == "gpt2":
         return tf.GPT2Config(n_embd=cfg.d_model, n_layer=cfg.n_layers, n_head=cfg.n_heads, n_inner=cfg.ff_dim,
@@ -117,7 +120,9 @@ def lm_config(cfg: HFConfig):
 
 def build_lm(cfg: HFConfig, seed: int | None = 0):
     """Random weights from torch's global generator, seeded with `seed` first unless it is None (the caller seeded)."""
-    from transformers import AutoModelForCausalLM
+    from transformers import (
+        AutoModelForCausalLM,  # transformers: the optional [hf] extra, imported only where an HF model is used
+    )
     if seed is not None:
         torch.manual_seed(seed)
     return AutoModelForCausalLM.from_config(lm_config(cfg), attn_implementation=cfg.attn)
@@ -270,7 +275,9 @@ class HFTokenModel(nn.Module):
     @staticmethod
     def select(state: HFCache, rows: torch.Tensor) -> HFCache:
         """A new cache holding only batch rows `rows` (Jacobi drops converged elements from the batch)."""
-        from transformers import DynamicCache
+        from transformers import (
+            DynamicCache,  # transformers: the optional [hf] extra, imported only where an HF model is used
+        )
         kv = state.kv
         if hasattr(kv, "layers"):
             new = DynamicCache(ddp_cache_data=[tuple(t.index_select(0, rows) for t in _layer_kv(kv, i))
@@ -313,7 +320,9 @@ class HFTokenModel(nn.Module):
         return getattr(text, "max_position_embeddings", None) or getattr(text, "n_positions", 10**9)
 
     def _new_kv(self):
-        from transformers import DynamicCache
+        from transformers import (
+            DynamicCache,  # transformers: the optional [hf] extra, imported only where an HF model is used
+        )
         kv = DynamicCache(config=self.lm.config)
         if any(getattr(layer, "is_sliding", False) for layer in getattr(kv, "layers", [])):
             raise ValueError("this LM has sliding-window cache layers, which cannot be rolled back exactly; "
@@ -485,10 +494,7 @@ HF_FORMAT = "vla-decode-bench/hf-checkpoint/v1"
 def save_hf_checkpoint(path, model: HFTokenModel, action_tok, instr_tok, record: dict | None = None):
     """A folder: lm/ (the LM's own `save_pretrained`, loadable by AutoModelForCausalLM alone), projector.safetensors
     (perception projector and normalisation) and config.json (ours: format, config, tokenizers, record)."""
-    import json
-    from pathlib import Path
 
-    from safetensors.torch import save_file
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     _quiet()
@@ -504,21 +510,23 @@ def save_hf_checkpoint(path, model: HFTokenModel, action_tok, instr_tok, record:
 
 def _quiet():
     """No per-load / per-save progress bars from transformers in our logs and tables."""
-    from transformers.utils import logging
+    from transformers.utils import (
+        logging,  # transformers: the optional [hf] extra, imported only where an HF model is used
+    )
     logging.disable_progress_bar()
 
 
 def load_hf_lm(path, cfg: HFConfig):
-    from transformers import AutoModelForCausalLM
+    from transformers import (
+        AutoModelForCausalLM,  # transformers: the optional [hf] extra, imported only where an HF model is used
+    )
     _quiet()
     return AutoModelForCausalLM.from_pretrained(str(path), attn_implementation=cfg.attn, local_files_only=True)
 
 
 def load_hf_model(path, model_cfg: dict, attn: str | None = None) -> HFTokenModel:
     """The model of an HF checkpoint folder (config.json's "model" given); `attn` overrides the attention."""
-    from pathlib import Path
 
-    from safetensors.torch import load_file
     path = Path(path)
     cfg = HFConfig(**{**model_cfg, **({"attn": attn} if attn else {})})
     for f in (path / "lm" / "config.json", path / "projector.safetensors"):

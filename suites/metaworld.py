@@ -111,7 +111,7 @@ class MetaWorldExpert:
     """Meta-World's shipped scripted policy (stateless, reads the 39-D state incl. the goal)."""
 
     def __init__(self, task: str):
-        from metaworld.policies import ENV_POLICY_MAP
+        from metaworld.policies import ENV_POLICY_MAP  # metaworld: about 1 s of gymnasium/mujoco set-up, imported only when its expert is used
 
         if task not in INSTRUCTIONS:
             raise KeyError(f"unknown Meta-World task {task!r}; valid: {', '.join(INSTRUCTIONS)}")

@@ -22,6 +22,13 @@ import zlib
 from multiprocessing import Pool
 
 import numpy as np
+import torch
+
+from bench.execution.rollout import run_episode
+from bench.execution.worker import build_policy
+from bench.methods import parse_method
+from bench.report.summary import wilson
+from suites import get_suite
 
 POS, REL = slice(1, 4), slice(8, 11)     # suites/libero_long/env.py object_rows: kind, pos(3), quat(4), pos - hand(3)
 
@@ -59,18 +66,13 @@ _W: dict = {}      # per worker process: the suite, the policy (built once), env
 
 
 def _init_worker(model: str) -> None:
-    import torch
     torch.set_num_threads(1)
-    from bench.methods import parse_method
-    from bench.execution.worker import build_policy
-    from suites import get_suite
     suite = get_suite("libero_long")
     _W.update(suite=suite, envs={},
               policy=build_policy(parse_method("libero_long", f"ar@{model}"), suite, check_ar=False, seed=0))
 
 
 def _run(job):
-    from bench.execution.rollout import run_episode
     sigma_cm, mode, model, task_name, episode = job
     suite, envs = _W["suite"], _W["envs"]
     task = suite.task(task_name)
@@ -101,8 +103,6 @@ def main(argv=None) -> int:
     if any(s < 0 for s in sigmas) or lo < 0 or hi < lo:
         ap.error("sigmas must be >= 0 and --episodes A-B with 0 <= A <= B")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from bench.report.summary import wilson
-    from suites import get_suite
     tasks = list(get_suite("libero_long").tasks)
     os.makedirs(a.out, exist_ok=True)
     path = os.path.join(a.out, "episodes.csv")

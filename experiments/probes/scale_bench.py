@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from common.provenance import footer
+
 ROOT = Path(__file__).resolve().parent.parent
 DECODERS = ("ar@teacher", "jacobi@teacher", "early_exit(sigma=1)@student")
 
@@ -67,9 +69,9 @@ def markdown(t: pd.DataFrame) -> str:
 
 
 def plot(eps: pd.DataFrame, toks: pd.DataFrame, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # matplotlib: about 0.5 s, imported only when a plot is drawn
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib: about 0.5 s, imported only when a plot is drawn
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     for w, g in eps.groupby("workers"):
         a.plot(g["batch_envs"], g["episodes_per_s"], "o-", label=f"{w} worker(s)")
@@ -104,7 +106,6 @@ def main(argv=None) -> int:
     eps.to_csv(out / "episodes_per_s.csv", index=False)
     toks.to_csv(out / "tokens_per_s.csv", index=False)
     plot(eps, toks, out / "scale.png")
-    from common.provenance import footer
     meta = json.loads((runs / f"tokens_b{a.batches[0]}" / "meta.json").read_text())
     command = "python -m experiments.probes.scale_bench " + " ".join(argv)
     md = ["# Runner and decoder scaling on Meta-World", "",

@@ -26,12 +26,12 @@ def _make_env(spec, suite, **kwargs):
 
 
 def _make_expert(spec):
-    from suites.libero_long.expert import ScriptedExpert
+    from suites.libero_long.expert import ScriptedExpert  # robosuite: about 1 s, imported only when the LIBERO-Long-like suite is used
     return ScriptedExpert(spec)
 
 
 def make_suite() -> Suite:
-    from suites.libero_long.tasks import TASKS
+    from suites.libero_long.tasks import TASKS  # robosuite: about 1 s, imported only when the LIBERO-Long-like suite is used
     tasks = {}
     for spec in TASKS:
         layout = [f"{it.name}.pos[3],quat_wxyz[4]" for it in spec.items]

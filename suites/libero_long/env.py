@@ -16,15 +16,16 @@ import time
 import weakref
 
 import gymnasium as gym
+import h5py
 import mujoco
 import numpy as np
 
 from suites.base import DEFAULT_IMAGE_SIZE
+from suites.libero_long import objects as O
 from suites.libero_long.camera import AGENTVIEW, camera_basis
 from suites.libero_long.predicates import evaluate
 from suites.libero_long.scene import LongHorizonScene
-from suites.libero_long.tasks import KINDS, MAX_ITEMS
-from suites.libero_long import objects as O
+from suites.libero_long.tasks import KINDS, MAX_ITEMS, TASKS
 
 OBJECT_COLS = 13       # kind index, pos(3), quat wxyz(4), pos - eef(3), joint, has_joint
 
@@ -315,8 +316,6 @@ def with_object_to_eef(base: np.ndarray, eef: np.ndarray, n_items: int) -> np.nd
 def upgrade_demo_file(path) -> int:
     """Bring a demo file collected before the eef-relative features existed up to the current state layout, in
     place (`python -m suites.libero_long.env upgrade FILE...`); returns how many demos were changed."""
-    import h5py
-    from suites.libero_long.tasks import TASKS
     specs = {t.name: t for t in TASKS}
     changed = 0
     with h5py.File(path, "a") as f:
