@@ -3,6 +3,11 @@
 Runs every (method, task, episode) on the same evaluation episodes (seeds from the suite, disjoint from the
 demonstrations), process-parallel (--workers, --batch-envs; --executor ray on a cluster), and writes one folder per run: episodes.parquet, decodes.parquet, meta.json,
 summary.md / summary.csv, plots, and with --trace one Rerun .rrd per episode. See --list for what exists.
+
+Exit status: 0 the run is complete; 2 bad input, refused in one line before anything is written (a folder another
+run holds, a checkpoint changed since the run being resumed started); 1 a fault stopped the run (worker processes
+that keep dying, a checkpoint changed under it, a full disk): one line says what, the finished episodes are kept and
+--resume completes it; 130 interrupted (Ctrl-C), --resume completes it.
 """
 from __future__ import annotations
 
@@ -14,14 +19,17 @@ import time
 from pathlib import Path
 
 from models.checkpoint import suite_names
-from common.cli import Parser, command, int_at_least, refusing
+from common.cli import Parser, command, int_at_least, one_line, refusing
+from common.files import atomic_write_text
 
 from common.provenance import environment
-from bench.execution.executors import EXECUTORS, connect, execute, make_units
-from bench.execution.journal import Journal
+from bench.execution.executors import EXECUTORS, WorkersLost, connect, execute, make_units
+from bench.execution.journal import Journal, hold_run_folder, is_disk_full
 from bench.methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
-from bench.validate import check_args, check_executor, check_models, check_run_folder
-from bench.execution.worker import WARMUP_CALLS
+from bench.validate import (check_args, check_checkpoints_unchanged, check_executor, check_models, check_run_folder,
+                            checkpoint_hashes)
+from bench.execution.worker import WARMUP_CALLS, CheckpointChanged
+from suites.quiet import set_verbose
 
 def list_everything() -> str:
     from decoders import REGISTRY
@@ -94,6 +102,8 @@ def parse_args(argv):
     ap.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
     ap.add_argument("--list", action="store_true", help="list suites, tasks, decoders and their options")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--verbose", action="store_true",
+                    help="also show robosuite's INFO and WARNING lines (dropped by default; its errors always show)")
     from models.device import add_device_args
     add_device_args(ap, "every token model")
     ap.add_argument("--action-space", default="bins",
@@ -121,6 +131,8 @@ def resolve_methods(a) -> list:
 @command
 def main(argv=None) -> int:
     a = parse_args(sys.argv[1:] if argv is None else argv)
+    if a.verbose:          # for this process and the workers it starts (suites.quiet: they inherit the environment)
+        set_verbose()
     if a.list:
         print(list_everything())
         return 0
@@ -134,9 +146,30 @@ def main(argv=None) -> int:
     check_executor(a)
     check_run_folder(a, out, [m.label for m in methods])
     checkpoints = check_models(suite, methods, a.execute)
+    hashes = checkpoint_hashes(checkpoints)            # each folder once, however many methods share it
+    if a.resume:
+        check_checkpoints_unchanged(out, checkpoints, hashes)
     workers = a.workers or os.cpu_count() or 1
     disconnect = connect(a.executor, a.address, workers, a.threads)    # a cluster that is not there: refused here
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        lock = hold_run_folder(out)        # a second run into this folder is refused here, before it writes anything
+        try:
+            return _run(a, argv, out, suite, tasks, methods, checkpoints, hashes, workers)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            return _stopped(*_disk_full(out, e))
+        finally:
+            lock.release()
+    finally:
+        disconnect()
+
+
+def _run(a, argv, out: Path, suite, tasks, methods, checkpoints: dict, hashes: dict, workers: int) -> int:
+    """The run itself, in a folder this process holds: the journal, meta.json, the episodes, Parquet, summary. A
+    fault during the run (workers that keep dying, a checkpoint changed under it, a full disk) stops it with one
+    line and exit status 1; what was journalled is kept and `--resume` completes it."""
     config = {"suite": a.suite, "tasks": tasks, "episodes": a.episodes, "first_episode": a.first_episode,
               "seed": a.seed, "methods": [m.label for m in methods], "check_ar": a.check_ar, "trace": a.trace,
               "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "device": a.device,
@@ -153,8 +186,9 @@ def main(argv=None) -> int:
     meta = {"config": config, "environment": environment(threads=a.threads, device=a.device),
             "seeds": {t: [suite.seed(t, "eval", e) for e in range(a.first_episode, a.first_episode + a.episodes)]
                       for t in tasks},
-            "models": {m.label: _model_record(a.suite, m) for m in methods}, "cluster": {}, "status": "running"}
-    meta_path.write_text(json.dumps(meta, indent=2, default=str))
+            "models": {m.label: _model_record(a.suite, m) for m in methods}, "checkpoint_sha256": hashes,
+            "cluster": {}, "status": "running"}
+    atomic_write_text(meta_path, json.dumps(meta, indent=2, default=str))
     print(f"{out}: {len(methods)} method(s) x {len(tasks)} task(s) x {a.episodes} episode(s); "
           f"{len(done)} done, {len(jobs)} to run on {workers} worker(s)"
           + (f" x {a.batch_envs} environments" if a.batch_envs > 1 else "") + f" ({a.executor})")
@@ -162,25 +196,59 @@ def main(argv=None) -> int:
         print(f"  {m.label}: model {m.model} ({checkpoint_path(a.suite, m.model) if m.policy == 'token' else '-'})")
     # run_id: a Ray worker process outlives a run and rebuilds its state for the next; test_crash: tests only
     # (bench.execution.worker._crash_for_test), carried in the config so that it reaches workers of any executor
-    wcfg = {**config, "methods": methods, "out": str(out), "checkpoints": checkpoints,
+    wcfg = {**config, "methods": methods, "out": str(out), "checkpoints": checkpoints, "checkpoint_sha256": hashes,
             "run_id": f"{out.resolve()}@{time.time()}", "test_crash": os.environ.get("VLA_TEST_CRASH")}
-    status = "complete"
+    status, fault = "error", None          # what meta.json says when a bug stops the run
     t0 = time.perf_counter()
     try:
         execute(make_units(jobs, a.batch_envs, workers), wcfg, workers, journal, len(jobs), meta["cluster"],
                 a.executor, a.address)
+        status = "complete"
     except KeyboardInterrupt:
         status = "interrupted"
         print("\ninterrupted: finished episodes are saved; run again with --resume to complete", file=sys.stderr)
+    except WorkersLost as e:
+        status, fault = "workers_lost", (str(e), AFTER_WORKERS_LOST)
+    except CheckpointChanged as e:
+        status, fault = "checkpoint_changed", (str(e), AFTER_CHECKPOINT_CHANGED)
+    except OSError as e:
+        if not is_disk_full(e):
+            raise
+        status, fault = "disk_full", _disk_full(out, e)
     finally:
-        disconnect()
-        journal.compact()
-        meta.update(status=status, wall_s=time.perf_counter() - t0, episodes_done=len(journal.episodes))
-        meta_path.write_text(json.dumps(meta, indent=2, default=str))
+        # the Parquet copy and meta.json, after a bug too; on a full disk they may not fit, the journal has the rows
+        try:
+            journal.compact()
+            meta.update(status=status, wall_s=time.perf_counter() - t0, episodes_done=len(journal.episodes))
+            atomic_write_text(meta_path, json.dumps(meta, indent=2, default=str))
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            status, fault = "disk_full", fault or _disk_full(out, e)
+    if fault is not None:
+        return _stopped(*fault, len(journal.episodes))
     if status == "complete":
         from bench.report.summary import write_summary
         print(write_summary(out, meta, with_plots=not a.no_plots))
     return 0 if status == "complete" else 130
+
+
+AFTER_WORKERS_LOST = ("--resume to complete it (workers that keep dying: look for why, e.g. memory (dmesg) or a "
+                      "crashing simulator)")
+AFTER_CHECKPOINT_CHANGED = "the checkpoint the run started with, then --resume; or another --out"
+
+
+def _disk_full(out: Path, e: OSError) -> tuple[str, str]:
+    return (f"cannot write in {out} ({os.strerror(e.errno)})",
+            "free space there (or copy the folder to a larger disk), then --resume")
+
+
+def _stopped(what: str, valid: str, saved: int | None = None) -> int:
+    """A fault during the run, in one line: what happened, what is kept, what to do; exit status 1 (2 is bad input,
+    found before any work)."""
+    kept = f"; the run stops, its {saved} finished episode(s) are saved" if saved is not None else "; the run stops"
+    print(f"error: {one_line(what)}{kept} — valid: {valid}", file=sys.stderr)
+    return 1
 
 
 def check_model_options(a, methods) -> None:

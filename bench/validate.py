@@ -10,12 +10,11 @@ import json
 import re
 from pathlib import Path
 
-from decoders import get_decoder
+from bench.execution.policy import check_execute
 from common.cli import Refused, output_path, refusal, refusing
 from common.files import folder_sha256
-
+from decoders import get_decoder
 from models.checkpoint import SHIPPED, checkpoint_path
-from bench.execution.policy import check_execute
 
 DECODER_FLAGS = (("sigma", "--sigma"), ("init", "--init"), ("fastv_k", "--fastv-k"), ("fastv_ratio", "--fastv-ratio"))
 EPISODE_LIMIT = 1_000_000        # suites.base.episode_seed's range

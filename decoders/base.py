@@ -21,6 +21,8 @@ class DecodeResult:
     trajectory: torch.Tensor | None = None     # (B, R+1, n): row 0 the initial guess, row r the state after pass r;
                                                # an element that stopped early repeats its last row
     converged: torch.Tensor | None = None      # (B,) bool, iterative decoders only
+    prefill_logits: torch.Tensor | None = None  # the prefill's logits, set by Decoder.run after its clock stops (a
+                                               # caller's check of them, e.g. for NaN, costs no decoder time)
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,9 @@ class Decoder:
         t1 = time.perf_counter()
         res = self.decode(model, pre, n, **opts)
         _sync(res.tokens)
-        return res, t1 - t0, time.perf_counter() - t1
+        t2 = time.perf_counter()
+        res.prefill_logits = pre[0]
+        return res, t1 - t0, t2 - t1
 
 
 def _sync(t: torch.Tensor) -> None:

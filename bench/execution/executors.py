@@ -2,8 +2,11 @@
 journal, one episode at a time as each finishes, whatever the executor.
 
 - inline: --workers 1, in the driver's process (debuggable, no pickling).
-- pool: a process pool on this machine (spawned interpreters: no forked torch thread pools or MuJoCo contexts);
-  workers push each finished episode onto a queue the driver drains while the units run.
+- pool: a process pool on this machine (concurrent.futures over spawned interpreters: no forked torch thread pools or
+  MuJoCo contexts); workers push each finished episode onto a queue that a driver thread drains while the units run.
+  A worker process that dies (SIGKILL, the OOM killer) breaks the pool at once (BrokenProcessPool): the episodes not
+  yet journalled run again in a new pool, up to POOL_RESTARTS times; after that the run stops with one line
+  (`WorkersLost`) and `--resume` completes it. It never waits for an episode that nobody runs.
 - ray: each unit is a Ray generator task on an existing cluster (--address) or on a local one started for the run
   (num_cpus = workers x threads; `connect`, before the run folder is written); the driver's ray.wait loop journals each episode as its task yields it. A worker
   lost mid-unit has the unit rerun by Ray (max_retries); the episodes it had already yielded come again and are
@@ -15,18 +18,22 @@ import math
 import multiprocessing as mp
 import os
 import queue
+import sys
+import threading
+import time
 from collections import defaultdict
-from pathlib import Path
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 
 from tqdm import tqdm
 
-from common.cli import Refused
-
 from bench.execution.journal import EPISODE_KEY
 from bench.execution.worker import _W, ensure_worker, init_worker, run_unit
+from common.cli import Refused
 from common.paths import ROOT
 
 EXECUTORS = ("pool", "ray")
+POOL_RESTARTS = 2          # new pools after worker processes died, before the run stops (--resume completes it)
 RAY_RETRIES = 3            # reruns of a unit whose worker process or node was lost (not of a unit that raised)
 RAY_INSTALL = "pip install -e '.[ray]' (or pip install 'ray>=2.9,<3'), or --executor pool"
 
@@ -90,34 +97,126 @@ def execute(units, wcfg: dict, workers: int, journal, total: int, record: dict, 
         sink.close()
 
 
+class WorkersLost(RuntimeError):
+    """Worker processes died in every pool the run started: it stops, its journalled episodes kept."""
+
+    def __init__(self, deaths: int, why: str):
+        super().__init__(f"worker processes died {deaths} times ({why})")
+        self.deaths = deaths
+
+
 def _pool_init(cfg: dict, q) -> None:
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     init_worker(cfg)
     _W["queue"] = q
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A pool worker whose driver was killed (SIGKILL: no cleanup ran) would otherwise go on to the end of its unit
+    and then wait for work forever, holding its memory; it ends itself within a second instead."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
 
 
 def _pool_unit(unit) -> int:
     n = 0
     for rows in run_unit(unit):
-        _W["queue"].put(rows)
+        _W["queue"].put(rows)          # a SimpleQueue: in the pipe before the unit's result is
         n += 1
     return n
 
 
-def _pool(units, wcfg, workers, sink) -> None:
+class _Reader(threading.Thread):
+    """Moves rows from the workers' pipe to the driver's thread. A worker killed while writing can leave half a
+    message there, on which a read never returns: this thread is then left behind (a daemon, with the pool whose
+    pipe it reads), never the driver."""
+
+    def __init__(self, q):
+        super().__init__(daemon=True)
+        self.q, self.rows, self.error = q, queue.Queue(), None
+        self.start()
+
+    def run(self):
+        try:
+            while True:
+                rows = self.q.get()
+                if rows is None:
+                    return
+                self.rows.put(rows)
+        except Exception as e:  # noqa: BLE001  (a garbled pipe after a worker died mid-write: the pool is broken)
+            self.error = e
+
+    def take(self, timeout: float) -> list:
+        out = []
+        try:
+            out.append(self.rows.get(timeout=timeout))
+            while True:
+                out.append(self.rows.get_nowait())
+        except queue.Empty:
+            return out
+
+
+def _pool(units, wcfg, workers, sink, restarts: int = POOL_RESTARTS) -> None:
+    """Run the units in a pool; when a worker process dies, again in a new pool those of their episodes that are
+    not journalled yet (sink.seen), up to `restarts` times."""
+    labels = [m.label for m in wcfg["methods"]]
+    for attempt in range(restarts + 1):
+        if not units:                  # nothing left (a --resume of a whole run only compacts it again)
+            return
+        try:
+            return _pool_once(units, wcfg, workers, sink)
+        except BrokenProcessPool as e:
+            units = [(mi, t, left) for mi, t, eps in units
+                     if (left := tuple(ep for ep in eps if (labels[mi], t, ep) not in sink.seen))]
+            why = " ".join(str(e).split()) or type(e).__name__
+            if units and attempt == restarts:
+                raise WorkersLost(attempt + 1, why) from e
+            if units:
+                tqdm.write(f"warning: a worker process died ({why}): rerunning the {sum(len(u[2]) for u in units)} "
+                           f"episode(s) not yet journalled in a new pool ({attempt + 1} of {restarts})",
+                           file=sys.stderr)
+
+
+def _pool_once(units, wcfg, workers, sink) -> None:
     ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    with ctx.Pool(workers, initializer=_pool_init, initargs=(wcfg, q)) as pool:
-        result = pool.map_async(_pool_unit, units, chunksize=1)
-        got, expected = 0, None
-        while expected is None or got < expected:
-            try:
-                rows = q.get(timeout=0.5)
-            except queue.Empty:
-                if expected is None and result.ready():
-                    expected = sum(result.get())       # re-raises a worker's exception (a bug, not an episode's)
-                continue
-            sink(*rows)
-            got += 1
+    q = ctx.SimpleQueue()
+    reader = _Reader(q)
+    pool = ProcessPoolExecutor(min(workers, len(units)), mp_context=ctx, initializer=_pool_init, initargs=(wcfg, q))
+    healthy = False
+    try:
+        pending = {pool.submit(_pool_unit, u) for u in units}
+        expected = got = 0
+        while pending or got < expected:
+            for rows in reader.take(timeout=0.2):
+                sink(*rows)
+                got += 1
+            if reader.error is not None and got < expected and not pending:
+                raise BrokenProcessPool(f"the workers' pipe broke ({reader.error})")
+            done, pending = wait(pending, timeout=0.05, return_when=FIRST_COMPLETED)
+            for f in done:
+                expected += f.result()   # BrokenProcessPool when a worker died; a worker's exception (a bug) re-raised
+        healthy = True
+    except BrokenProcessPool:
+        while batch := reader.take(timeout=0.5):       # rows that reached the pipe before the pool broke are kept
+            for rows in batch:
+                sink(*rows)
+        raise
+    finally:
+        if healthy:
+            q.put(None)                                # the reader's end; nobody else writes any more
+            pool.shutdown(wait=True)
+        else:
+            _stop(pool)
+
+
+def _stop(pool) -> None:
+    """Stop a pool's workers now (an error, an interrupt, a broken pool): Python 3.11 has no public way to end
+    running work, and shutdown would wait for it."""
+    for p in list((getattr(pool, "_processes", None) or {}).values()):
+        if p.is_alive():
+            p.kill()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def ray_available() -> bool:

@@ -15,8 +15,8 @@ import torch
 
 from bench.execution.metrics import action_l1, agreement, decode_metrics
 from decoders import get_decoder
-from models.prefix import IMAGE_KEYS, pad_features, tokens_to_actions
 from models.device import model_device, sync
+from models.prefix import IMAGE_KEYS, pad_features, tokens_to_actions
 
 
 class Policy(Protocol):
@@ -129,7 +129,7 @@ class TokenPolicy:
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return act_batch([self], [obs])[0]
 
-    def spawn(self) -> "TokenPolicy":
+    def spawn(self) -> TokenPolicy:
         """Another policy on the same model, decoder and options with its own per-episode state: one per environment
         a worker steps in lockstep (bench.execution.batched), so their prefixes decode as one batch."""
         other = copy.copy(self)
@@ -221,7 +221,10 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
         actions = actions[:, :p0.execute]
     sync(p0.device)
     latency = time.perf_counter() - t0
-    # record keeping, outside the timed region
+    # record keeping, outside the timed region. NaN logits are looked for at prefill only: a check in every forward
+    # would cost each decoder time in proportion to its forward calls (AR's most)
+    if res.prefill_logits is not None and not bool(torch.isfinite(res.prefill_logits).all()):
+        raise FloatingPointError("the model returned non-finite (NaN/inf) logits at prefill")
     metrics = {k: v.tolist() for k, v in decode_metrics(res).items()}
     if p0.check_ar:
         with torch.inference_mode():

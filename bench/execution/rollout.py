@@ -1,5 +1,6 @@
 """One episode: reset on its seed, ask the policy for chunks and step them, record every call. An exception
-inside the episode (environment or policy) ends it as a failure with its error text; the run goes on.
+inside the episode (environment or policy), a non-finite observation or non-finite prefill logits
+(bench.execution.policy) end it as a failure with its error text; the run goes on.
 
 `Episode` is the rollout as a state machine (begin; take a chunk when the action queue is empty; step one action;
 finish), so that `run_episode` and the lockstep loop of bench.execution.batched, which steps several environments one action
@@ -14,7 +15,7 @@ import numpy as np
 
 DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
                  "agreement_ar", "action_l1_ar", "non_action", "batch_size", "latency_share_s",
-                 "reused_tokens")
+                 "reused_tokens", "token_ids")
 
 
 class Episode:
@@ -41,6 +42,7 @@ class Episode:
 
     def begin(self) -> None:
         self.obs, _ = self.env.reset(seed=self.seed)
+        _check_finite(self.obs, 0)
         self.policy.reset(self.task, self.seed)
         stats = self._render_stats()
         if stats is not None:
@@ -72,7 +74,7 @@ class Episode:
     def take(self, chunk) -> None:
         """The chunk the policy returned for the current observation (its record in policy.last)."""
         rec = self.policy.last or {}
-        self.decodes.append({"step": self.steps, **{k: rec.get(k) for k in DECODE_FIELDS}})
+        self.decodes.append({"step": self.steps, **{k: _plain(rec.get(k)) for k in DECODE_FIELDS}})
         if self.trace is not None and rec.get("tokens"):
             self.trace.decode(self.steps, rec)
         self.queue = list(chunk)
@@ -81,6 +83,7 @@ class Episode:
         a = self.queue.pop(0)
         self.obs, _, terminated, truncated, info = self.env.step(a)
         self.steps += 1
+        _check_finite(self.obs, self.steps)
         self.success = self.success or bool(info.get("success", False))
         self.subgoals = max(self.subgoals, int(info.get("subgoals", 0)))
         if self.trace is not None:
@@ -113,6 +116,19 @@ def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None 
             ep.guard(ep.step)
         # a chunk stepped to its end with the episode still going: decode again (the loop's condition)
     return ep.finish()
+
+
+def _check_finite(obs: dict, step: int) -> None:
+    """A simulator that returns NaN or inf fails its episode here, with the reason, instead of feeding the policy
+    garbage for the rest of it (outside the policy's timed calls; frames are integers and need no check)."""
+    for k, v in obs.items():
+        if isinstance(v, np.ndarray) and v.dtype.kind == "f" and not np.isfinite(v).all():
+            raise ValueError(f"the environment returned a non-finite (NaN/inf) observation {k!r} at step {step}")
+
+
+def _plain(v):
+    """Arrays in a record (token ids) as lists: journal rows and Parquet columns of plain values."""
+    return v.tolist() if isinstance(v, np.ndarray) else v
 
 
 def _with_image(env, policy, obs):

@@ -13,9 +13,11 @@ import json
 import os
 import re
 import resource
+import signal
 from pathlib import Path
 
 from bench.methods import checkpoint_path
+from common.files import folder_sha256
 
 WARMUP_CALLS = 3
 _W: dict = {}      # per-worker state: config, envs by (task, env kwargs), policies by method (built once per worker)
@@ -55,9 +57,30 @@ def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None =
                        name=method.label, execute=execute)
 
 
+class CheckpointChanged(RuntimeError):
+    """A worker found a method's checkpoint other than the one the driver hashed at the run's start: the run stops
+    (its rows would mix two models under one label)."""
+
+
+def _check_checkpoint(method, folder: str | None) -> None:
+    """The checkpoint folder this worker is about to load has the sha256 the driver recorded (meta.json); each
+    folder is hashed once per worker process and run, however many methods share it."""
+    expected = _W["cfg"].get("checkpoint_sha256", {}).get(method.label)
+    if not expected or not folder:
+        return
+    hashes = _W.setdefault("hashes", {})
+    if folder not in hashes:
+        hashes[folder] = folder_sha256(folder)
+    if hashes[folder] != expected:
+        raise CheckpointChanged(f"the checkpoint of method {method.label} ({folder}) changed on disk after the run "
+                                f"started (sha256 {expected[:12]} then, {hashes[folder][:12]} now)")
+
+
 def _policy(mi: int):
     cfg, method = _W["cfg"], _W["cfg"]["methods"][mi]
     if mi not in _W["policies"]:
+        if method.policy == "token":
+            _check_checkpoint(method, cfg.get("checkpoints", {}).get(method.label))
         _W["policies"][mi] = build_policy(method, _W["suite"], cfg["check_ar"], cfg["seed"], cfg.get("execute"),
                                           cfg.get("checkpoints", {}).get(method.label),
                                           cfg["device"], cfg["dtype"], cfg["action_space"])
@@ -137,22 +160,24 @@ def _rows(mi, task_name, episode, seed, ep, decs, batch_envs):
     key = {"method": method.label, "task": task_name, "episode": episode}
     ep = {"suite": _W["suite"].name, **key, "seed": seed, "decoder": method.alias or method.decoder,
           "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts), **ep,
-          "batch_envs": batch_envs, "worker_pid": os.getpid(),
+          "batch_envs": batch_envs, "decode_rows": len(decs), "worker_pid": os.getpid(),
           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     return ep, [{**key, **d} for d in decs]
 
 
 def _crash_for_test(task_name: str, episode: int) -> None:
-    """Tests only (tests/test_executors.py): VLA_TEST_CRASH=TASK:EPISODE:MARKER kills this worker process the first
-    time that episode finishes (before its rows are returned), leaving MARKER so that its rerun goes through: how
-    a lost worker is simulated."""
+    """Tests only (tests/bench/test_faults.py, tests/bench/test_executors.py): VLA_TEST_CRASH=TASK:EPISODE:MARKER
+    SIGKILLs this worker process the first time that episode finishes (before its rows are returned), leaving the
+    file MARKER so that its rerun goes through: how a lost worker is simulated. MARKER `always` kills it every time
+    (workers that keep dying)."""
     spec = _W["cfg"].get("test_crash")        # the driver's VLA_TEST_CRASH, carried in the config to any executor
     if not spec:
         return
     task, ep, marker = spec.split(":", 2)
-    if (task, int(ep)) == (task_name, episode) and not os.path.exists(marker):
-        Path(marker).write_text(str(os.getpid()))
-        os._exit(17)
+    if (task, int(ep)) == (task_name, episode) and (marker == "always" or not os.path.exists(marker)):
+        if marker != "always":
+            Path(marker).write_text(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _sigma(method) -> int | None:

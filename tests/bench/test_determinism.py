@@ -1,0 +1,65 @@
+"""The same command gives the same run: every decoder usable on Meta-World, and the random policy, run again, at
+--workers 2 and at --batch-envs 4 give the same episode outcomes and, call for call, the same token ids and
+iterations (an episode's seed and each call's initial-guess seed depend on the episode, not on the worker, the
+order or the batch). One tiny run of all the methods together per setting."""
+import pandas as pd
+import pytest
+
+from bench import run as bench_run
+from decoders import REGISTRY
+
+# each registered decoder as it runs on the tiny 2-layer model (FastV's default layer k=2 needs 3 layers)
+ON_METAWORLD = {"ar": "ar", "early_exit": "early_exit", "fastv": "fastv(k=1)", "jacobi": "jacobi",
+                "jacobi_commit": "jacobi_commit", "one_forward": "one_forward", "relaxed": "relaxed"}
+NEEDS_CAMERA = {"token_reuse"}          # reuses camera tokens, which no Meta-World model has
+EPISODE = ["method", "task", "episode"]
+
+
+def run(tiny_ckpt, out, *more) -> int:
+    methods = [f"{spec}@{tiny_ckpt}" for spec in ON_METAWORLD.values()] + ["random"]
+    return bench_run.main(["--suite", "metaworld", "--no-plots", "--tasks", "reach", "--episodes", "4",
+                           "--out", str(out), "--methods", *methods, *more])
+
+
+def outcomes(folder) -> list:
+    eps = pd.read_parquet(folder / "episodes.parquet")
+    assert not eps.duplicated(EPISODE).any() and eps["error"].isna().all()
+    return eps[[*EPISODE, "seed", "steps", "success", "subgoals", "decode_rows"]].sort_values(EPISODE).values.tolist()
+
+
+def calls(folder) -> list:
+    decs = pd.read_parquet(folder / "decodes.parquet").sort_values([*EPISODE, "step"])
+    return [(m, t, e, s, None if pd.isna(i) else int(i), None if ids is None else tuple(ids))
+            for m, t, e, s, i, ids in decs[[*EPISODE, "step", "iterations", "token_ids"]].itertuples(index=False)]
+
+
+@pytest.fixture(scope="module")
+def first(tiny_ckpt, tmp_path_factory):
+    out = tmp_path_factory.mktemp("determinism") / "first"
+    assert run(tiny_ckpt, out, "--workers", "1") == 0
+    return out
+
+
+def test_every_registered_decoder_is_covered_or_refused_on_metaworld(tiny_ckpt, tmp_path, capsys):
+    assert set(REGISTRY) == set(ON_METAWORLD) | NEEDS_CAMERA
+    for name in NEEDS_CAMERA:
+        assert bench_run.main(["--suite", "metaworld", "--decoder", name, "--model", str(tiny_ckpt), "--tasks",
+                               "reach", "--episodes", "1", "--out", str(tmp_path / name)]) == 2
+        assert "on a model with camera tokens" in capsys.readouterr().err and not (tmp_path / name).exists()
+
+
+def test_the_first_run_has_every_method_with_token_ids(first):
+    decs = pd.read_parquet(first / "decodes.parquet")
+    assert decs["method"].nunique() == len(ON_METAWORLD) + 1
+    tokens = decs[decs["method"] != "random"]
+    assert tokens["token_ids"].map(len).eq(tokens["tokens"]).all()        # each call's ids, all of them
+    assert decs.loc[decs["method"] == "random", "token_ids"].isna().all()
+
+
+@pytest.mark.parametrize("setting", [["--workers", "1"], ["--workers", "2"], ["--workers", "1", "--batch-envs", "4"]],
+                         ids=["again", "workers2", "batch4"])
+def test_the_same_command_gives_the_same_run(tiny_ckpt, first, tmp_path, setting):
+    out = tmp_path / "run"
+    assert run(tiny_ckpt, out, *setting) == 0
+    assert outcomes(out) == outcomes(first)
+    assert calls(out) == calls(first)
