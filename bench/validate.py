@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 from pathlib import Path
 
+from bench.execution.executors import RAY_INSTALL, ray_available
 from bench.execution.policy import check_execute
 from common.cli import Refused, output_path, refusal, refusing
 from common.files import folder_sha256
 from decoders import get_decoder
-from models.checkpoint import SHIPPED, checkpoint_path
+from models.checkpoint import SHIPPED, checkpoint_path, load_checkpoint
+from suites import get_suite
 
 DECODER_FLAGS = (("sigma", "--sigma"), ("init", "--init"), ("fastv_k", "--fastv-k"), ("fastv_ratio", "--fastv-ratio"))
 EPISODE_LIMIT = 1_000_000        # suites.base.episode_seed's range
@@ -22,7 +25,6 @@ EPISODE_LIMIT = 1_000_000        # suites.base.episode_seed's range
 
 def check_args(a):
     """-> (suite, tasks). The checks that need no model and no run folder."""
-    from suites import get_suite
     with refusing():
         suite = get_suite(a.suite)
         tasks = [suite.task(t).name for t in a.tasks.split(",")] if a.tasks else list(suite.tasks)   # aliases too
@@ -81,7 +83,6 @@ def check_run_folder(a, out: Path, labels: list[str]) -> None:
 
 def check_executor(a) -> None:
     """--executor / --address: an address only for Ray, and Ray importable when asked for."""
-    from bench.execution.executors import RAY_INSTALL, ray_available
     if a.address and a.executor != "ray":
         raise Refused(f"--address {a.address} without --executor ray would be ignored",
                       "--executor ray --address ADDR, or no --address")
@@ -94,7 +95,6 @@ def check_executor(a) -> None:
 def check_address(address: str, timeout_s: float = 5.0) -> None:
     """A cluster address is HOST:PORT or ray://HOST:PORT, and something listens there: ray.init on a dead address
     waits for many minutes before it gives up, so the driver knocks first."""
-    import socket
     m = re.fullmatch(r"(?:ray://)?\[?([^\[\]]+?)\]?:(\d+)", address)
     valid = "HOST:PORT of a running cluster's head (`ray start --head` prints it), ray://HOST:PORT, or auto"
     if not m:
@@ -108,7 +108,6 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
 def check_models(suite, methods, execute: int | None) -> dict[str, str]:
     """Load each method's checkpoint once, resolve its decoder's options against it and the execution horizon
     against its chunk. -> {method label: the checkpoint folder validated} for the workers to load."""
-    from models.checkpoint import load_checkpoint
     models, folders = {}, {}
     for m in methods:
         if m.policy != "token":

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 from collections import deque
 
+from bench.execution.policy import TokenPolicy, act_batch
 from bench.execution.rollout import Episode
 
 
 def act_all(policies: list, observations: list[dict]) -> list:
     """One batched decoder call when every policy is a token model, else one call per policy."""
-    from bench.execution.policy import TokenPolicy, act_batch
     if all(isinstance(p, TokenPolicy) for p in policies):
         return act_batch(policies, observations)
     return [p.act(o) for p, o in zip(policies, observations)]

@@ -237,7 +237,7 @@ def connect(executor: str, address: str | None, workers: int, threads: int):
     (Ray only). -> a function that leaves it again (shuts down a cluster started here; nothing for the pool)."""
     if executor != "ray":
         return lambda: None
-    import ray
+    import ray  # ray: the optional [ray] extra, imported only with --executor ray
     if ray.is_initialized():                   # the caller's own cluster (the tests share one): theirs to close
         return lambda: None
     # workers import this checkout, not another copy of the package installed in the same environment
@@ -257,7 +257,7 @@ def connect(executor: str, address: str | None, workers: int, threads: int):
 
 
 def _ray(units, wcfg, sink, address, record: dict) -> None:
-    import ray
+    import ray  # ray: the optional [ray] extra, imported only with --executor ray
     record.update(cluster_record(ray, address))
     try:
         task = ray.remote(num_cpus=wcfg["threads_per_worker"], max_retries=RAY_RETRIES,

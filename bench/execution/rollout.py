@@ -13,6 +13,8 @@ import traceback
 
 import numpy as np
 
+from bench.execution.policy import warm_up
+
 DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
                  "agreement_ar", "action_l1_ar", "non_action", "batch_size", "latency_share_s",
                  "reused_tokens", "token_ids")
@@ -107,7 +109,6 @@ def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None 
     ep = Episode(env, policy, task, seed, trace, max_steps)
     ep.guard(ep.begin)
     if warmup_calls:
-        from bench.execution.policy import warm_up
         ep.guard(lambda: (warm_up(policy, ep.observation(), warmup_calls), ep.restart_clock()))
     ep.guard(ep.calibrate)
     while not ep.done:

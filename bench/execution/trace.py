@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 from bench.execution.metrics import token_masks
 
@@ -80,6 +81,5 @@ class EpisodeTrace:
 
 def entity_paths(path: str | Path) -> set[str]:
     """Entity paths of an .rrd, read back with Rerun's own reader (what the tests check)."""
-    from rerun.chunk import RrdReader
     summary = RrdReader(str(path)).store().summary()
     return {line.split()[0] for line in str(summary).splitlines() if line.startswith("/")}

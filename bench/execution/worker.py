@@ -16,17 +16,23 @@ import resource
 import signal
 from pathlib import Path
 
-from bench.methods import checkpoint_path
+import torch
+
+from bench.execution.batched import run_lockstep
+from bench.execution.policy import ExpertPolicy, RandomPolicy, TokenPolicy
+from bench.execution.rollout import run_episode
 from common.files import folder_sha256
+from decoders import get_decoder
+from models.checkpoint import checkpoint_path, load_checkpoint
+from models.device import DTYPES
+from suites import get_suite
 
 WARMUP_CALLS = 3
 _W: dict = {}      # per-worker state: config, envs by (task, env kwargs), policies by method (built once per worker)
 
 
 def init_worker(cfg: dict) -> None:
-    import torch
     torch.set_num_threads(cfg["threads_per_worker"])
-    from suites import get_suite
     _W.clear()
     _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, slots={}, warm=set())
 
@@ -39,13 +45,10 @@ def ensure_worker(cfg: dict) -> None:
 
 def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None, folder: str | None = None,
                  device: str = "cpu", dtype: str = "float32", action_space: str = "bins"):
-    from bench.execution.policy import ExpertPolicy, RandomPolicy, TokenPolicy
     if method.policy == "expert":
         return ExpertPolicy()
     if method.policy == "random":
         return RandomPolicy(suite.action_dim, chunk=4, seed=seed)
-    from models.checkpoint import load_checkpoint
-    from models.device import DTYPES
     # the folder the driver validated (bench.validate), else the method's own name for it; FastV reads attention
     # probabilities, so a `transformers` model is loaded with eager attention for it
     model, atok, itok, _ = load_checkpoint(folder or checkpoint_path(suite.name, method.model), suite=suite.name,
@@ -114,8 +117,6 @@ def _slots(mi: int, task_name: str, b: int) -> list[tuple]:
 
 def run_unit(unit: tuple[int, str, tuple[int, ...]]):
     """Yield (episode row, decode rows) for each episode of the unit, as each finishes."""
-    from bench.execution.batched import run_lockstep
-    from bench.execution.rollout import run_episode
     mi, task_name, episodes = unit
     cfg, suite = _W["cfg"], _W["suite"]
     method, task = cfg["methods"][mi], suite.task(task_name)
@@ -146,7 +147,7 @@ def _trace(mi: int, task, episode: int, seed: int, policy):
     cfg = _W["cfg"]
     if not cfg["trace"]:
         return None
-    from bench.execution.trace import EpisodeTrace
+    from bench.execution.trace import EpisodeTrace  # rerun-sdk: about 0.5 s, imported only with --trace
     method = cfg["methods"][mi]
     path = Path(cfg["out"]) / "traces" / _safe(method.label) / f"{task.name}_ep{episode:03d}.rrd"
     return EpisodeTrace(path, f"{method.label}/{task.name}/{episode}", task.instruction,
@@ -184,7 +185,6 @@ def _sigma(method) -> int | None:
     """The method's exit point with the decoder's default filled in (early_exit without sigma= runs at 16)."""
     if method.policy != "token":
         return None
-    from decoders import get_decoder
     return get_decoder(method.decoder).resolve(None, **method.opts).get("sigma")
 
 
