@@ -23,8 +23,9 @@ $(BIN)/.installed: pyproject.toml
 
 setup: $(BIN)/.installed
 
+# one pytest process per core (pytest-xdist); --dist loadfile keeps a module's tests, and its module-scoped runs, together
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # The comparison table: every decoder on every task of $(SUITE), same episodes for every method, into a new folder
 # runs/$(SUITE)/<date>_bench (ignored by git, so a clone stays clean; OUT=DIR [RESUME=1] to choose or complete one).

@@ -1,4 +1,27 @@
+import importlib.abc
 import os
+import sys
+
+# The optional extras (pyproject.toml) by the package each installs; a test that needs one skips, naming it.
+EXTRAS = {"transformers": "hf", "ray": "ray"}
+# VLA_WITHOUT=transformers,ray: those packages cannot be imported here, as if their extras were not installed, so that
+# the bare `.[test]` profile is tested in any environment (tests/test_install_profiles.py). Set before anything below
+# imports; processes the tests spawn (pool workers) do not see it, and none of them needs an extra.
+WITHOUT = {m.strip() for m in os.environ.get("VLA_WITHOUT", "").split(",") if m.strip()}
+
+
+class _Without(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in WITHOUT:
+            raise ModuleNotFoundError(f"No module named {name!r} (VLA_WITHOUT={','.join(sorted(WITHOUT))})",
+                                      name=name)
+        return None
+
+
+if WITHOUT:
+    for loaded in [m for m in sys.modules if m.partition(".")[0] in WITHOUT]:
+        del sys.modules[loaded]
+    sys.meta_path.insert(0, _Without())
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -15,6 +38,12 @@ from models.transformer import ModelConfig, TokenModel  # noqa: E402
 
 # One thread: deterministic counts, and no oversubscription on small CI machines.
 torch.set_num_threads(1)
+
+
+def importorskip_extra(module: str):
+    """pytest.importorskip, the skip's reason naming the extra that installs `module` (and how to install it)."""
+    extra = EXTRAS[module]
+    return pytest.importorskip(module, reason=f"needs {module}, the [{extra}] extra: pip install -e '.[{extra}]'")
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,8 @@ import math
 
 import pandas as pd
 
+from bench.report.cells import cell
+
 CALIB = ("calib_prefill_s", "calib_step_s", "calib_block_s")
 
 
@@ -69,10 +71,11 @@ def ceiling_markdown(ceil: pd.DataFrame) -> str:
     lines = ["| model | prefill ms | 1-token step ms | block ms (n-1 tokens) | per-call overhead ms | one pass ms | "
              "AR call ms (measured) | AR modelled ms | one-pass ceiling | ceiling, AR modelled |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in ceil.itertuples():
-        lines.append(f"| {r.model} | {r.prefill_ms:.3f} | {r.step_ms:.3f} | {r.block_ms:.3f} | {r.overhead_ms:.3f} | "
-                     f"{r.one_pass_ms:.3f} | {r.ar_call_ms:.3f} | {r.ar_modelled_ms:.3f} | {r.ceiling:.2f}x | "
-                     f"{r.ceiling_modelled:.2f}x |")
+    for r in ceil.itertuples():    # without an AR row the measured AR call and its ceiling are blank
+        ms = [cell(v, ".3f") for v in (r.prefill_ms, r.step_ms, r.block_ms, r.overhead_ms, r.one_pass_ms, r.ar_call_ms,
+                                       r.ar_modelled_ms)]
+        lines.append(f"| {r.model} | " + " | ".join(ms) + f" | {cell(r.ceiling, '.2f', 'x')} | "
+                     f"{cell(r.ceiling_modelled, '.2f', 'x')} |")
     return "\n".join(lines)
 
 

@@ -3,11 +3,18 @@ from __future__ import annotations
 
 import math
 
+import pandas as pd
+
 
 def missing(v) -> bool:
     """None, NaN or inf: a value the run did not measure or that does not apply (a speedup without an AR row,
     one_forward's decode-only columns, tok/s of a policy that emits no tokens)."""
-    return v is None or (isinstance(v, (float, int)) and not isinstance(v, bool) and not math.isfinite(v))
+    if v is None or pd.isna(v):
+        return True
+    try:
+        return not math.isfinite(float(v))
+    except (TypeError, ValueError):
+        return False
 
 
 def cell(v, spec: str = ".1f", unit: str = "") -> str:

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from common.cli import Parser, command, int_at_least, refusing
+
 KEYS = ["suite", "task", "episode", "seed"]
 
 
@@ -26,7 +28,8 @@ def load_method(spec: str) -> pd.DataFrame:
     """'RUN:METHOD' -> that method's finished episodes (the method follows the last colon)."""
     run, sep, method = spec.rpartition(":")
     if not sep or not run or not method:
-        raise ValueError(f"{spec!r}: expected RUN:METHOD (a run folder or its episodes.parquet, then a method)")
+        raise ValueError(f"{spec!r}: expected RUN:METHOD; valid: a run folder or its episodes.parquet, a colon, then "
+                         "a method of that run (several joined by +)")
     path = Path(run)
     if path.is_dir():
         path = path / "episodes.parquet"
@@ -72,18 +75,20 @@ def paired_difference(a: pd.DataFrame, b: pd.DataFrame, n_boot: int = 10000, see
             "per_task": {t: {"difference": 100 * r["mean"], "pairs": int(r["size"])} for t, r in per_task.iterrows()}}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_args(argv):
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("a", help="RUN:METHOD (or several joined by +), the reference (e.g. teacher AR)")
     ap.add_argument("b", help="RUN:METHOD (or several joined by +), the method compared with it")
-    ap.add_argument("--boot", type=int, default=10000, help="bootstrap resamples")
+    ap.add_argument("--boot", type=int_at_least(1), default=10000, help="bootstrap resamples")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
-    a = ap.parse_args(argv)
-    try:
+    return ap.parse_args(argv)
+
+
+@command
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    with refusing():                # the runs and methods named, and whether they pair: the user's input
         r = paired_difference(load_pooled(a.a), load_pooled(a.b), a.boot)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     if a.json:
         print(json.dumps(r, indent=1))
         return 0

@@ -9,9 +9,10 @@ import numpy as np
 import pandas as pd
 
 from bench.report.ceiling import ceiling_markdown, ceiling_meta, ceiling_table, with_shares
-from common.provenance import footer
+from bench.report.cells import cell
 from bench.report.frontier import frontier_plot, sigma_plot
 from common.paths import DOCS
+from common.provenance import footer
 
 METRICS_DOC = DOCS / "metrics.md"
 
@@ -36,7 +37,21 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
+# decoders whose prefill call already decodes (one_forward's fused first pass): the time after their prefill is not
+# their decode, so the decode-only columns do not apply to them (blank, not a number: it read 44x)
+NO_DECODE_ONLY = ("one_forward",)
+
+
+def in_run_order(labels, given=None, ar=()) -> list:
+    """Method labels in the order the run was given them (`given`, meta.json's method list), AR rows first; labels
+    the list does not hold keep their order after it."""
+    labels = list(dict.fromkeys(labels))
+    rank = {m: i for i, m in enumerate(given or [])}
+    return sorted(labels, key=lambda m: (m not in ar, rank.get(m, len(rank))))
+
+
+def method_table(eps: pd.DataFrame, decs: pd.DataFrame, order=None) -> pd.DataFrame:
+    """One row per method, in `order` (the run's method list) with AR first."""
     d = decs.copy()
     d["tok_s"] = d["tokens"] / d["latency_s"]
     d["hz"] = d["actions"] / d["latency_s"]
@@ -45,21 +60,24 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
     pre = pd.to_numeric(d["prefill_s"], errors="coerce") if "prefill_s" in d else math.nan   # None: expert rows
     d["tok_s_decode"] = d["tokens"] / (d["latency_s"] - pre)
     rows = []
-    for label, e in eps.groupby("method", sort=False):
-        dd = d[d["method"] == label]
+    ar = set(eps.loc[eps["decoder"] == "ar", "method"])
+    for label in in_run_order(eps["method"], order, ar):
+        e, dd = eps[eps["method"] == label], d[d["method"] == label]
         k, n = int(e["success"].sum()), len(e)
         lo, hi = wilson(k, n)
         tok = dd["tok_s"][dd["tokens"] > 0]
         row = {"method": label, "decoder": e["decoder"].iloc[0], "sigma": e["sigma"].iloc[0],
                "model": e["model"].iloc[0], "calls": len(dd), "tokens": dd["tokens"].max(),
                "tok_s_mean": tok.mean(), "tok_s_median": tok.median(), "tok_s_min": tok.min(), "tok_s_max": tok.max(),
-               "tok_s_decode_mean": dd["tok_s_decode"][dd["tokens"] > 0].astype(float).mean(),
+               "tok_s_decode_mean": math.nan if e["decoder"].iloc[0] in NO_DECODE_ONLY
+               else dd["tok_s_decode"][dd["tokens"] > 0].astype(float).mean(),
                "hz": dd["hz"].mean(), "chunk_hz": dd["chunk_hz"].mean(),
                "latency_ms_median": 1e3 * dd["latency_s"].median(),
                "iterations": dd["iterations"].mean(), "fixed_tokens": dd["fixed_tokens"].mean(),
                "fixed_by_input": dd["fixed_by_input"].mean() if "fixed_by_input" in dd else math.nan,
                "success": k / n, "success_lo": lo, "success_hi": hi, "episodes": n,
-               "subgoals": e["subgoals"].mean(), "loop_hz": e["loop_hz"].mean(), "errors": int(e["error"].notna().sum())}
+               "subgoals": e["subgoals"].mean(), "loop_hz": e["loop_hz"].mean(),
+               "errors": int(e["error"].notna().sum()) if "error" in e else 0}    # runs before the column: none
         if "agreement_ar" in dd and dd["agreement_ar"].notna().any():
             row["agreement_ar"] = dd["agreement_ar"].mean()
             row["action_l1_ar"] = dd["action_l1_ar"].mean()
@@ -74,19 +92,22 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame) -> pd.DataFrame:
     return t
 
 
-def task_table(eps: pd.DataFrame) -> pd.DataFrame:
+def task_table(eps: pd.DataFrame, order=None, tasks=None) -> pd.DataFrame:
+    """One row per (method, task): methods in the run's order with AR first, tasks in the run's order."""
     rows = []
-    for (label, task), e in eps.groupby(["method", "task"], sort=False):
-        k, n = int(e["success"].sum()), len(e)
-        lo, hi = wilson(k, n)
-        rows.append({"method": label, "task": task, "success": k / n, "success_lo": lo, "success_hi": hi,
-                     "episodes": n, "steps": e["steps"].mean(), "subgoals": e["subgoals"].mean(),
-                     "wall_s": e["wall_s"].mean()})
+    ar = set(eps.loc[eps["decoder"] == "ar", "method"]) if "decoder" in eps else set()
+    methods = in_run_order(eps["method"], order, ar)
+    task_rank = {t: i for i, t in enumerate(tasks or [])}
+    for label in methods:
+        own = eps[eps["method"] == label]
+        for task in sorted(dict.fromkeys(own["task"]), key=lambda t: task_rank.get(t, len(task_rank))):
+            e = own[own["task"] == task]
+            k, n = int(e["success"].sum()), len(e)
+            lo, hi = wilson(k, n)
+            rows.append({"method": label, "task": task, "success": k / n, "success_lo": lo, "success_hi": hi,
+                         "episodes": n, "steps": e["steps"].mean(), "subgoals": e["subgoals"].mean(),
+                         "wall_s": e["wall_s"].mean()})
     return pd.DataFrame(rows)
-
-
-def _fmt(v, spec=".1f"):
-    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
 def to_markdown(t: pd.DataFrame) -> str:
@@ -97,17 +118,29 @@ def to_markdown(t: pd.DataFrame) -> str:
         (["% of ceiling"] if has_ceiling else []) + (["agreement ar"] if has_agree else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.itertuples():
-        cells = [r.method, r.model, _fmt(r.tok_s_mean), _fmt(r.tok_s_min), _fmt(r.tok_s_max), _fmt(r.speedup, ".2f") + "x",
-                 _fmt(r.tok_s_decode_mean), _fmt(r.speedup_decode, ".2f") + "x", _fmt(r.chunk_hz),
-                 _fmt(r.hz), _fmt(r.iterations, ".2f"), _fmt(r.fixed_tokens, ".2f"), _fmt(r.fixed_by_input, ".2f"),
-                 f"{100 * r.success:.1f} [{100 * r.success_lo:.1f}, {100 * r.success_hi:.1f}]", _fmt(r.subgoals, ".2f"),
+        cells = [r.method, r.model, cell(r.tok_s_mean), cell(r.tok_s_min), cell(r.tok_s_max),
+                 cell(r.speedup, ".2f", "x"),
+                 cell(r.tok_s_decode_mean), cell(r.speedup_decode, ".2f", "x"), cell(r.chunk_hz),
+                 cell(r.hz), cell(r.iterations, ".2f"), cell(r.fixed_tokens, ".2f"), cell(r.fixed_by_input, ".2f"),
+                 f"{100 * r.success:.1f} [{100 * r.success_lo:.1f}, {100 * r.success_hi:.1f}]", cell(r.subgoals, ".2f"),
                  str(r.episodes)]
         if has_ceiling:
-            cells.append(_fmt(100 * r.ceiling_share, ".0f") + ("%" if r.ceiling_share == r.ceiling_share else ""))
+            cells.append(cell(100 * r.ceiling_share, ".0f", "%"))
         if has_agree:
-            cells.append(_fmt(getattr(r, "agreement_ar"), ".3f"))
+            cells.append(cell(getattr(r, "agreement_ar"), ".3f"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def error_line(eps: pd.DataFrame, t: pd.DataFrame) -> str | None:
+    """How many episodes an error ended (counted as failures in the table), per method with its first reason."""
+    if "error" not in eps or not eps["error"].notna().any():
+        return None
+    failed = eps[eps["error"].notna()]
+    first = lambda m: " ".join(str(failed.loc[failed["method"] == m, "error"].iloc[0]).split())[:120]  # noqa: E731
+    per = [f"{m}: {int((failed['method'] == m).sum())} ({first(m)})" for m in t["method"]
+           if (failed["method"] == m).any()]
+    return f"{len(failed)} episode(s) ended by an error, counted as failures: " + "; ".join(per)
 
 
 def task_markdown(tt: pd.DataFrame) -> str:
@@ -130,9 +163,9 @@ def task_markdown(tt: pd.DataFrame) -> str:
 
 
 def plots(out: Path, t: pd.DataFrame, decs: pd.DataFrame) -> list[Path]:
-    import matplotlib
+    import matplotlib  # only where plots are drawn (--no-plots never loads it)
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # pyplot (~0.4 s): as above
     files = [p for p in (sigma_plot(out / "speedup_success_vs_sigma.png", t), frontier_plot(out / "frontier.png", t))
              if p is not None]
     methods = [m for m in t["method"] if (decs["method"] == m).any() and decs.loc[decs["method"] == m, "tokens"].max() > 0]
@@ -168,7 +201,7 @@ EXIT_POINTS = (16, 12, 8, 4, 3, 2, 1)     # the seed's four, then the three that
 def exit_point_markdown(t: pd.DataFrame) -> str | None:
     """The seed's Table 7 layout: exit point (none = Jacobi to convergence, then the sigmas of EXIT_POINTS the run
     holds) x {teacher, student}; None unless both models hold the same exit points, none included."""
-    def cell(model, sigma):
+    def grid_cell(model, sigma):
         if sigma is None:
             r = t[(t["model"] == model) & t["decoder"].isin(JACOBI_DECODERS)]
         else:
@@ -178,24 +211,26 @@ def exit_point_markdown(t: pd.DataFrame) -> str | None:
             return None
         r = r.iloc[0]
         share = r.get("ceiling_share", math.nan)
-        return (f"{r['tok_s_mean']:.0f} | {_fmt(r.get('tok_s_decode_mean', math.nan), '.0f')} | {r['speedup']:.2f}x | "
-                f"{_fmt(100 * share, '.0f')}{'%' if share == share else ''} | {r['iterations']:.2f} | {success_ci(r)}")
+        return (f"{cell(r['tok_s_mean'], '.0f')} | {cell(r.get('tok_s_decode_mean', math.nan), '.0f')} | "
+                f"{cell(r['speedup'], '.2f', 'x')} | {cell(100 * share, '.0f', '%')} | "
+                f"{cell(r['iterations'], '.2f')} | {success_ci(r)}")
     half = "tok/s | decode-only tok/s | speedup | % of ceiling | iterations | success [95% CI]"
     lines = [f"| exit point | teacher {half} | student {half} |", "|---|" + "---|" * 12]
     # the teacher is the model of the run's AR row (else the one not called student); the student the other one,
     # so a named student (e.g. --methods ... 'ceed(sigma=16)@student_states') gets the table too
-    models = list(t["model"].unique())
+    # (only models with exit-point rows count: a one_forward row on student_fused beside them is no third model)
+    models = list(t.loc[t["decoder"].isin(JACOBI_DECODERS + ("early_exit", "ceed")), "model"].unique())
     ar_models = list(t.loc[t["decoder"] == "ar", "model"].unique())
     teachers = ar_models if len(ar_models) == 1 else [m for m in models if m != "student"]
     students = [m for m in models if m not in teachers]
     if len(teachers) != 1 or len(students) != 1:
         return None
     lines.insert(0, f"teacher = {teachers[0]}, student = {students[0]}\n")
-    held = [s for s in EXIT_POINTS if cell(teachers[0], s) is not None or cell(students[0], s) is not None]
+    held = [s for s in EXIT_POINTS if grid_cell(teachers[0], s) is not None or grid_cell(students[0], s) is not None]
     if not held:
         return None
     for sigma in [None, *held]:
-        a, b = cell(teachers[0], sigma), cell(students[0], sigma)
+        a, b = grid_cell(teachers[0], sigma), grid_cell(students[0], sigma)
         if a is None or b is None:
             return None
         lines.append(f"| {'none' if sigma is None else sigma} | {a} | {b} |")
@@ -206,15 +241,18 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
     out = Path(out)
     meta = meta or json.loads((out / "meta.json").read_text())
     eps, decs = pd.read_parquet(out / "episodes.parquet"), pd.read_parquet(out / "decodes.parquet")
-    t, tt = method_table(eps, decs), task_table(eps)
+    c = meta["config"]
+    t, tt = method_table(eps, decs, c.get("methods")), task_table(eps, c.get("methods"), c.get("tasks"))
     ceil = ceiling_table(eps, decs, t)
     t = with_shares(t, ceil)
     t.to_csv(out / "summary.csv", index=False)
     tt.to_csv(out / "summary_tasks.csv", index=False)
-    c = meta["config"]
     parts = [f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)"
              + (f", executing the first {c['execute']} action(s) of each chunk" if c.get("execute") else ""),
              to_markdown(t)]
+    errors = error_line(eps, t)
+    if errors:
+        parts.append(errors)
     if len(ceil):
         parts += ["One-pass ceiling per model, measured in this run (medians; see the definitions):",
                   ceiling_markdown(ceil)]

@@ -14,17 +14,19 @@ import time
 
 import torch
 
+from common.cli import Parser, Refused, command, int_at_least, number_in, refusing
+from common.provenance import environment, footer
 from decoders import get_decoder
 from models.device import check_device
-
-from common.provenance import environment, footer
+from models.hf import ACTION_SPACES, FAMILIES, SIZES, random_hf_model
+from models.synthetic import random_prefix
 
 FLOAT64 = {"float64": torch.float64}
 
 
 def restrict_to(ids_from: int, ids_to: int):
     """A LogitsProcessor keeping only vocabulary ids ids_from..ids_to-1 (the action ids)."""
-    from transformers import LogitsProcessor
+    from transformers import LogitsProcessor  # the optional [hf] extra: imported only where it is used
 
     class OnlyActionIds(LogitsProcessor):
         def __call__(self, input_ids, scores):
@@ -37,7 +39,7 @@ def restrict_to(ids_from: int, ids_to: int):
 @torch.no_grad()
 def generate_tokens(model, prefix: dict, n: int) -> torch.Tensor:
     """Greedy `generate` on the prefix embeddings, in the model's token space (bins, or ids for "vocab")."""
-    from transformers import LogitsProcessorList
+    from transformers import LogitsProcessorList  # the optional [hf] extra: imported only where it is used
     x = model.embed_prefix(prefix)
     procs = LogitsProcessorList([restrict_to(model.V - 256, model.V)] if model.action_space == "bins" else [])
     ids = model.lm.generate(inputs_embeds=x, attention_mask=torch.ones(x.shape[:2], dtype=torch.long, device=x.device),
@@ -72,38 +74,54 @@ def compare(model, prefixes: list[dict], sigmas=(1, 2, 3)) -> dict:
 
 
 def random_prefixes(cfg, batch: int, count: int, seed: int, device="cpu") -> list[dict]:
-    from models.synthetic import random_prefix
     return [{k: v.to(device) for k, v in random_prefix(cfg, batch, seed=seed + i).items()} for i in range(count)]
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_args(argv):
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--families", default="llama,gpt2")
     ap.add_argument("--dtypes", default="float64,float32", help="float64, float32, bfloat16, float16")
     ap.add_argument("--batches", default="1,8")
-    ap.add_argument("--prefixes", type=int, default=120, help="prefix rows per family, dtype and batch size")
+    ap.add_argument("--prefixes", type=int_at_least(1), default=120,
+                    help="prefix rows per family, dtype and batch size")
     ap.add_argument("--action-spaces", default="bins,vocab")
-    ap.add_argument("--chunk", type=int, default=2)
-    ap.add_argument("--action-dim", type=int, default=4)
+    ap.add_argument("--chunk", type=int_at_least(1), default=2)
+    ap.add_argument("--action-dim", type=int_at_least(1), default=4)
     ap.add_argument("--size", default="tiny")
-    ap.add_argument("--weight-std", type=float, default=0.1)
+    ap.add_argument("--weight-std", type=number_in(0, lo_open=True), default=0.1)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--threads", type=int, default=1)
-    a = ap.parse_args(argv)
-    from models.hf import ACTION_SPACES, FAMILIES, random_hf_model
+    ap.add_argument("--threads", type=int_at_least(1), default=1)
+    return ap.parse_args(argv)
+
+
+def check(a) -> tuple[dict, torch.device, list[int]]:
+    """The flags' lists, checked before any model is built: -> dtypes by name, the device, the batch sizes."""
     try:
-        dtypes = {}
-        for d in a.dtypes.split(","):
-            dtypes[d] = FLOAT64[d] if d in FLOAT64 else check_device(a.device, d)[1]
-        device = check_device(a.device, "float32")[0]
-        for f in a.families.split(","):
-            if f not in FAMILIES:
-                raise ValueError(f"--families: unknown family {f!r}; valid: {', '.join(FAMILIES)}")
-        for s in a.action_spaces.split(","):
-            if s not in ACTION_SPACES:
-                raise ValueError(f"--action-spaces: unknown {s!r}; valid: {', '.join(ACTION_SPACES)}")
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+        import transformers  # noqa: F401  (the optional [hf] extra, and slow: loaded only by this check)
+    except ImportError:
+        raise Refused("bench.tools.hf_check needs the `transformers` package, which is not installed",
+                      "pip install -e '.[hf]'") from None
+    dtypes = {d: FLOAT64[d] if d in FLOAT64 else check_device(a.device, d)[1] for d in a.dtypes.split(",")}
+    device = check_device(a.device, "float32")[0]
+    for f in a.families.split(","):
+        if f not in FAMILIES:
+            raise Refused(f"--families: unknown family {f!r}", ", ".join(FAMILIES))
+    for s in a.action_spaces.split(","):
+        if s not in ACTION_SPACES:
+            raise Refused(f"--action-spaces: unknown {s!r}", ", ".join(ACTION_SPACES))
+    if a.size not in SIZES:
+        raise Refused(f"--size {a.size!r} is unknown", ", ".join(SIZES))
+    batches = [int(b) for b in a.batches.split(",") if b.isdigit() and int(b) > 0]
+    if len(batches) != len(a.batches.split(",")):
+        raise Refused(f"--batches {a.batches!r}", "comma-separated positive integers, e.g. 1,8")
+    return dtypes, device, batches
+
+
+@command
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    with refusing():
+        dtypes, device, batches = check(a)
     torch.set_num_threads(a.threads)
     rows = []
     t0 = time.perf_counter()
@@ -113,7 +131,7 @@ def main(argv=None):
             model = model.to(device, dt)
             for space in a.action_spaces.split(","):
                 model.action_space = space
-                for B in map(int, a.batches.split(",")):
+                for B in batches:
                     pre = random_prefixes(model.cfg, B, max(1, a.prefixes // B), seed=1000 * B, device=device)
                     rows.append({"family": fam, "dtype": dname, "space": space, "batch": B, **compare(model, pre)})
     print("| family | dtype | action space | batch | prefixes | tokens | AR != generate (tokens, chunks) | "
@@ -127,7 +145,8 @@ def main(argv=None):
     n = a.chunk * a.action_dim
     print(f"\nRandom-weight {a.size} LMs (weight std {a.weight_std}), n = {n} tokens per chunk, early exit sigma 1, 2, 3; "
           f"{time.perf_counter() - t0:.0f} s. " + footer(environment(device=a.device)))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

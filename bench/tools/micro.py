@@ -21,11 +21,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from decoders import get_decoder
-from models.device import add_device_args, check_device, sync
+from bench.validate import check_micro
 from common.cli import Parser, command, int_at_least, number_in, refusing
-
 from common.provenance import environment, footer
+from decoders import get_decoder
+from models.checkpoint import load_checkpoint
+from models.device import add_device_args, check_device, sync
+from models.hf import random_hf_model
+from models.synthetic import random_model, random_prefix
 
 
 class TimedModel:
@@ -178,8 +181,6 @@ def main(argv=None):
     add_device_args(ap)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    from models.synthetic import random_prefix
-    from bench.validate import check_micro
     with refusing():
         device, dtype = check_device(a.device, a.dtype)
     with refusing("--checkpoint: " if a.checkpoint else "--size: "):
@@ -216,13 +217,10 @@ def main(argv=None):
 
 def _model(a):
     if a.checkpoint:
-        from models.checkpoint import load_checkpoint
         return load_checkpoint(a.checkpoint, attn=a.attn if a.attn != "sdpa" else None)[0]
     if a.hf:
-        from models.hf import random_hf_model
         return random_hf_model(a.hf, a.size, attn=a.attn, weight_std=None, chunk=a.chunk, action_dim=a.action_dim,
                                state_tokens=a.perception_tokens)
-    from models.synthetic import random_model
     return random_model(a.size, a.weight_std, chunk=a.chunk, action_dim=a.action_dim)
 
 

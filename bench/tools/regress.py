@@ -20,13 +20,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from decoders import get_decoder
-from models.prefix import to_prefix
-
-from common.provenance import environment
 from bench.execution.metrics import agreement, decode_metrics
+from bench.execution.policy import TokenPolicy
 from bench.methods import checkpoint_path, has_student, student_teacher
+from common.cli import Parser, Refused, command, int_at_least, number_in, refusing
 from common.paths import ROOT
+from common.provenance import environment
+from decoders import get_decoder
+from models.checkpoint import load_checkpoint
+from models.prefix import to_prefix
+from suites import SUITES, get_suite
 
 REGRESS = ROOT / "results" / "regress"
 BASELINE = REGRESS / "baseline.json"
@@ -55,16 +58,13 @@ def prefixes_path(suite: str) -> Path:
 def load_prefixes(suite: str) -> dict[str, np.ndarray]:
     p = prefixes_path(suite)
     if not p.is_file():
-        raise FileNotFoundError(f"no recorded prefixes {p}; run `python -m bench.tools.regress record --suite {suite}`")
+        raise FileNotFoundError(f"no recorded prefixes {p}; valid: record them first with "
+                                f"`python -m bench.tools.regress record --suite {suite}`")
     return dict(np.load(p, allow_pickle=False))
 
 
 def record_prefixes(suite_name: str, episodes: int, every: int) -> Path:
     """Observations of AR-teacher rollouts on evaluation episodes (every k-th policy call)."""
-    from suites import get_suite
-
-    from bench.execution.policy import TokenPolicy
-    from models.checkpoint import load_checkpoint
     suite = get_suite(suite_name)
     model, atok, itok, _ = load_checkpoint(checkpoint_path(suite_name, "teacher"), suite=suite_name)
     pol = TokenPolicy(model, atok, itok, "ar")
@@ -119,7 +119,6 @@ def methods_for(suite: str):
 
 def deterministic_figures(suite: str) -> dict[str, dict]:
     """Per method: mean/max iterations, mean fixed tokens, agreement with AR, iteration speedup (n-1)/iterations."""
-    from models.checkpoint import load_checkpoint
     pre = load_prefixes(suite)
     models = {}
     out, ar_tokens = {}, None
@@ -151,7 +150,6 @@ def deterministic_figures(suite: str) -> dict[str, dict]:
 def wall_speedups(suite: str, repeats: int = 3) -> dict[str, float]:
     """Median-latency speedup vs AR at batch 1 over the recorded prefixes, all methods in one process, interleaved
     call by call so that machine load affects every method alike."""
-    from models.checkpoint import load_checkpoint
     torch.set_num_threads(1)
     pre = load_prefixes(suite)
     n_pre = min(len(pre["instruction"]), 48)
@@ -216,18 +214,44 @@ def check_wall(suites: list[str], tolerance: float) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_args(argv):
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("command", choices=("record", "baseline", "check"))
     ap.add_argument("--suite", action="append", help="suite(s); default: every suite with a shipped teacher")
-    ap.add_argument("--episodes", type=int, default=2, help="record: evaluation episodes per task")
-    ap.add_argument("--every", type=int, default=5, help="record: keep every k-th policy call")
-    ap.add_argument("--tolerance", type=float, default=0.15)
-    a = ap.parse_args(argv)
-    from suites import SUITES
+    ap.add_argument("--episodes", type=int_at_least(1), default=2, help="record: evaluation episodes per task")
+    ap.add_argument("--every", type=int_at_least(1), default=5, help="record: keep every k-th policy call")
+    ap.add_argument("--tolerance", type=number_in(0, 1, hi_open=True), default=0.15)
+    return ap.parse_args(argv)
+
+
+def check_suites(a) -> list[str]:
+    """The suites to work on, each with what the command needs: a teacher (record), and recorded prefixes (baseline,
+    check) and a baseline holding the suite (check)."""
     shipped = [s for s in SUITES if (checkpoint_path(s, "teacher") / "config.json").is_file()]
+    for s in a.suite or []:
+        if s not in shipped:
+            raise Refused(f"--suite {s!r} is not a suite with a shipped teacher", ", ".join(shipped))
     # record needs only a teacher; baseline and check also need the recorded prefixes
     suites = a.suite or [s for s in shipped if a.command == "record" or prefixes_path(s).is_file()]
+    for s in suites if a.command != "record" else []:
+        if not prefixes_path(s).is_file():
+            load_prefixes(s)                                        # refuses, saying how to record them
+    if a.command == "check":
+        if not BASELINE.is_file():
+            raise Refused(f"no baseline at {BASELINE}", "make one with `python -m bench.tools.regress baseline`")
+        held = json.loads(BASELINE.read_text()).get("suites", {})
+        for s in suites:
+            if s not in held:
+                raise Refused(f"the baseline {BASELINE} holds no suite {s!r}", f"{', '.join(held) or 'none'}, or "
+                              "regenerate it with `python -m bench.tools.regress baseline`")
+    return suites
+
+
+@command
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    with refusing():
+        suites = check_suites(a)
     if a.command == "record":
         for s in suites:
             print(f"recorded {record_prefixes(s, a.episodes, a.every)}")

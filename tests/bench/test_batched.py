@@ -5,15 +5,17 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import importorskip_extra, tiny_model
 
 from bench import run as bench_run
 from bench.execution.batched import run_lockstep
 from bench.execution.policy import TokenPolicy
 from bench.execution.rollout import Episode, run_episode
+from decoders import get_decoder
+from models.hf import random_hf_model
+from models.synthetic import random_model, random_prefix
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from suites import get_suite
-
-from conftest import tiny_model
 
 EPISODES, SLOTS = 7, 3
 
@@ -147,36 +149,30 @@ def test_bad_batch_envs_is_refused(args, needle, capsys):
     assert needle in capsys.readouterr().err
 
 
-def _models():
-    from models.synthetic import random_model
-    yield "ours", random_model("small", 0.3, seed=4, dtype=torch.float64, image_size=16, patch=8)
-    try:
-        from models.hf import random_hf_model
-    except ImportError:                                    # transformers not installed: our model only
-        return
-    for family in ("llama", "gpt2"):
-        yield family, random_hf_model(family, "tiny", weight_std=0.1, attn="eager", chunk=4,
-                                      action_dim=4).to(torch.float64)
+def _model(family: str):
+    """Our model, or a `transformers` one of that family (skipped, naming the [hf] extra, without transformers)."""
+    if family == "ours":
+        return random_model("small", 0.3, seed=4, dtype=torch.float64, image_size=16, patch=8)
+    importorskip_extra("transformers")
+    return random_hf_model(family, "tiny", weight_std=0.1, attn="eager", chunk=4, action_dim=4).to(torch.float64)
 
 
+@pytest.mark.parametrize("family", ["ours", "llama", "gpt2"])
 @pytest.mark.parametrize("decoder,opts", [
     ("ar", {}), ("jacobi", {}), ("jacobi_commit", {}), ("early_exit", {"sigma": 2}), ("one_forward", {}),
     ("relaxed", {"tau": 2}), ("fastv", {"k": 1, "ratio": 0.5}),
 ])
-def test_each_row_of_a_batch_decodes_as_alone_float64(decoder, opts):
+def test_each_row_of_a_batch_decodes_as_alone_float64(decoder, opts, family):
     """The decoder level under bench.execution.policy.act_batch: a batch with one seed per row gives every row the tokens and
     pass count of that row alone, for our model and `transformers` ones."""
-    from decoders import get_decoder
-    from models.synthetic import random_prefix
-    dec = get_decoder(decoder)
-    for name, model in _models():
-        pre, seeds = random_prefix(model.cfg, 5, seed=9), [11, 12, 13, 14, 15]
-        extra = {"seed": seeds} if "seed" in dec.options else {}
-        opts = dec.resolve(model, **opts)
-        # one seed per row is how act_batch calls (its options resolved once, then validate=False)
-        batch, _, _ = dec.run(model, pre, validate=False, **{**opts, **extra})
-        for i, s in enumerate(seeds):
-            one, _, _ = dec.run(model, {k: v[i:i + 1] for k, v in pre.items()}, validate=False,
-                                **{**opts, **({"seed": s} if extra else {})})
-            assert torch.equal(one.tokens[0], batch.tokens[i]), f"{name} {decoder}: row {i}"
-            assert int(one.forward_passes[0]) == int(batch.forward_passes[i])
+    dec, model = get_decoder(decoder), _model(family)
+    pre, seeds = random_prefix(model.cfg, 5, seed=9), [11, 12, 13, 14, 15]
+    extra = {"seed": seeds} if "seed" in dec.options else {}
+    opts = dec.resolve(model, **opts)
+    # one seed per row is how act_batch calls (its options resolved once, then validate=False)
+    batch, _, _ = dec.run(model, pre, validate=False, **{**opts, **extra})
+    for i, s in enumerate(seeds):
+        one, _, _ = dec.run(model, {k: v[i:i + 1] for k, v in pre.items()}, validate=False,
+                            **{**opts, **({"seed": s} if extra else {})})
+        assert torch.equal(one.tokens[0], batch.tokens[i]), f"{family} {decoder}: row {i}"
+        assert int(one.forward_passes[0]) == int(batch.forward_passes[i])

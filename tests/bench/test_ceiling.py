@@ -1,10 +1,13 @@
-"""The one-pass ceiling and the speed columns, on hand-built run rows (the arithmetic of bench.report.ceiling/summary)."""
+"""The one-pass ceiling, the speed columns, the tables' cells and the frontier's labels, on hand-built run rows
+(bench.report)."""
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 
-from bench.report.ceiling import ceiling_meta, ceiling_table, with_shares
+from bench.report.ceiling import ceiling_markdown, ceiling_meta, ceiling_table, with_shares
+from bench.report.frontier import clusters, frontier_plot, shared_label, sigma_plot, speed_axis
 from bench.report.summary import exit_point_markdown, method_table, to_markdown
 
 
@@ -69,3 +72,66 @@ def test_exit_point_grid_holds_sigma_below_four():
     labelled = [{**r, "method": f"{r['decoder']}({r['sigma']})@{r['model']}"} for r in rows]
     prev = [{**r, "method": r["method"] + "init=prev", "tok_s_mean": 999.0} for r in labelled]
     assert exit_point_markdown(pd.DataFrame(prev + labelled)) == md
+
+
+def test_tables_follow_the_run_order_with_ar_first_and_blank_what_does_not_apply():
+    eps, decs = _rows()
+    fused = [{**r, "method": "one_forward(sigma=1)@student", "decoder": "one_forward"} for r in eps.to_dict("records")
+             if r["method"] != "ar@teacher"]
+    fused_decs = [{**r, "method": "one_forward(sigma=1)@student"} for r in decs.to_dict("records")
+                  if r["method"] != "ar@teacher"]
+    # the journal holds the rows in the order workers finished them: AR last here
+    eps = pd.concat([pd.DataFrame(fused), eps.iloc[::-1]], ignore_index=True)
+    decs = pd.concat([pd.DataFrame(fused_decs), decs], ignore_index=True)
+    given = ["ceed(sigma=1)@student", "one_forward(sigma=1)@student", "ar@teacher"]
+    t = method_table(eps, decs, given)
+    assert t["method"].tolist() == ["ar@teacher", "ceed(sigma=1)@student", "one_forward(sigma=1)@student"]
+    one = t.set_index("method").loc["one_forward(sigma=1)@student"]
+    assert math.isnan(one["tok_s_decode_mean"]) and math.isnan(one["speedup_decode"])     # its prefill is its call
+    row = next(ln for ln in to_markdown(t).splitlines() if ln.startswith("| one_forward"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[5] == "2.86x" and cells[6] == "" and cells[7] == ""
+    assert method_table(eps, decs)["method"].iloc[0] == "ar@teacher"          # without the list: AR first still
+
+
+def test_without_an_ar_row_speedups_and_ceilings_are_blank_not_nan():
+    eps, decs = _rows()
+    keep = eps["method"] != "ar@teacher"
+    t = method_table(eps[keep], decs[decs["method"] != "ar@teacher"])
+    ceil = ceiling_table(eps[keep], decs[decs["method"] != "ar@teacher"], t)
+    text = to_markdown(with_shares(t, ceil)) + "\n" + ceiling_markdown(ceil)
+    assert "nan" not in text and "-x" not in text and "| 3.300 |" in text, text
+    assert "| 2.97x |" in text                        # the modelled ceiling is still there: (2 + 15 x 0.5 + 0.3) / 3.3
+
+
+def test_coinciding_frontier_points_share_one_label():
+    assert shared_label(["early_exit(σ=16)", "early_exit(σ=12)", "early_exit(σ=8)"]) == "early_exit(σ=16 | 12 | 8)"
+    assert shared_label(["jacobi", "early_exit(σ=16)", "early_exit(σ=8)"]) == "jacobi / early_exit(σ=16 | 8)"
+    assert shared_label(["fastv(k=2,ratio=0.5)", "fastv(k=1,ratio=0.5)"]) == "fastv(k=2 | 1,ratio=0.5)"
+    assert shared_label(["jacobi", "jacobi(init=prev)"]) == "jacobi | jacobi(init=prev)"
+    assert shared_label(["ar"]) == "ar"
+    x, y = np.array([1.37, 1.39, 1.40, 1.75, 0.97]), np.array([92.0, 92.0, 92.0, 93.0, 92.0])
+    assert sorted(map(sorted, clusters(x, y, 2.0, 12.0))) == [[0, 1, 2], [3], [4]]
+
+
+def test_plots_of_a_decoder_alone_have_no_ar_to_divide_by(tmp_path):
+    """A lone Jacobi row (its sigma None, the column of object type): the exit-point plot and a frontier against
+    tok/s are drawn (this crashed in sigma_plot on int(None))."""
+    t = pd.DataFrame([{"method": "jacobi@teacher", "decoder": "jacobi", "sigma": None, "model": "teacher",
+                       "tokens": 16, "tok_s_mean": 4000.0, "speedup": math.nan, "success": 1.0, "success_lo": 0.2,
+                       "success_hi": 1.0, "ceiling": math.nan}])
+    assert speed_axis(t)[0] == "tok_s_mean"
+    assert sigma_plot(tmp_path / "s.png", t).stat().st_size > 0
+    assert frontier_plot(tmp_path / "f.png", t).stat().st_size > 0
+
+
+def test_errors_are_counted_where_the_rows_say_so_and_runs_without_the_column_read_none():
+    from bench.report.summary import error_line
+    eps, decs = _rows()
+    assert method_table(eps.drop(columns=["error"]), decs)["errors"].tolist() == [0, 0]    # rows before the column
+    eps.loc[4, "error"] = "RuntimeError: the simulation\nbecame unstable"
+    t = method_table(eps, decs)
+    assert t["errors"].tolist() == [0, 1]
+    assert error_line(eps, t) == ("1 episode(s) ended by an error, counted as failures: ceed(sigma=1)@student: 1 "
+                                  "(RuntimeError: the simulation became unstable)")           # one line
+    assert error_line(eps.assign(error=None), t) is None

@@ -1,22 +1,22 @@
 """The whole pipeline on a `transformers` architecture: training.train --arch, training.distill from that teacher,
-bench.run / bench.tools.micro on its checkpoint; and the --device / --dtype / --action-space errors before any work."""
+bench.run / bench.tools.micro on its checkpoint; and the --device / --dtype / --action-space errors before any work
+(those run without `transformers` too: the other tests skip there, naming the [hf] extra)."""
 import json
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import importorskip_extra
 
-pytest.importorskip("transformers")
-
-from bench.tools import micro  # noqa: E402
-from bench import run as bench_run  # noqa: E402
-from training import train  # noqa: E402
-from models.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
-from training.distill import collect_trajectories, load_trajectories, train_student  # noqa: E402
-from models.hf import random_hf_model  # noqa: E402
-from models.tokenizers import ActionTokenizer, InstructionTokenizer  # noqa: E402
-from suites.collect import collect  # noqa: E402
+from bench import run as bench_run
+from bench.tools import micro
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.hf import random_hf_model
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
+from suites.collect import collect
+from training import train
+from training.distill import collect_trajectories, load_trajectories, train_student
 
 TINY = ["--d-model", "32", "--layers", "2", "--heads", "2", "--batch", "8", "--steps", "6", "--eval-every", "3",
         "--threads", "1"]
@@ -29,16 +29,22 @@ def demos(tmp_path_factory):
     return str(path)
 
 
+@pytest.fixture
+def transformers_installed():
+    importorskip_extra("transformers")
+
+
 @pytest.fixture(scope="module")
 def hf_ckpt(tmp_path_factory):
     """A random-weight Llama policy for Meta-World's shapes (39 state values, 4 proprio, 4 action dims)."""
+    importorskip_extra("transformers")
     model = random_hf_model("llama", "tiny", weight_std=0.1, chunk=4, action_dim=4, instr_len=12, suite="metaworld")
     tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
     return save_checkpoint(tmp_path_factory.mktemp("ck") / "llama", model, tok, InstructionTokenizer(max_len=12),
                            {"kind": "teacher", "hyper": {"obs_keys": ["state", "proprio"]}})
 
 
-def test_train_arch_llama_writes_a_loadable_checkpoint_and_resumes_bit_for_bit(demos, tmp_path):
+def test_train_arch_llama_writes_a_loadable_checkpoint_and_resumes_bit_for_bit(transformers_installed, demos, tmp_path):
     common = ["--suite", "metaworld", "--data", demos, "--arch", "llama", *TINY, "--save-every", "3"]
     train.main([*common, "--out", str(tmp_path / "full"), "--state", str(tmp_path / "s.pt")])
     train.main([*common, "--out", str(tmp_path / "resumed"), "--state", str(tmp_path / "s.pt"), "--resume"])
@@ -65,7 +71,7 @@ def test_train_errors_name_what_is_valid(demos, tmp_path, args, needle, capsys):
     assert err.startswith("error: ") and needle.replace("; valid:", " — valid:") in err, err
 
 
-def test_bfloat16_training_runs_under_autocast(demos, tmp_path):
+def test_bfloat16_training_runs_under_autocast(transformers_installed, demos, tmp_path):
     train.main(["--suite", "metaworld", "--data", demos, "--arch", "gpt2", *TINY, "--dtype", "bfloat16",
                 "--out", str(tmp_path / "bf16"), "--state", str(tmp_path / "bf.pt")])
     rec = json.loads((tmp_path / "bf16" / "config.json").read_text())["record"]
@@ -132,7 +138,7 @@ def test_bench_run_refuses_cuda_without_one(capsys):
     assert "sees no CUDA device here — valid: cpu" in capsys.readouterr().err
 
 
-def test_micro_hf_reports_block_costs_and_refuses_fastv_on_sdpa(tmp_path, capsys):
+def test_micro_hf_reports_block_costs_and_refuses_fastv_on_sdpa(transformers_installed, tmp_path, capsys):
     micro.main(["--hf", "gpt2", "--size", "tiny", "--chunk", "1", "--action-dim", "4", "--prefixes", "1",
                 "--repeats", "1", "--warmup", "1", "--block-repeats", "1", "--methods", "ar,jacobi",
                 "--out", str(tmp_path)])

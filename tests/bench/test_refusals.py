@@ -16,15 +16,13 @@ import pytest
 import torch
 
 from bench import run as bench_run
-
-from bench.tools import micro
-from training import distill
-from training import interpolate
-from training import train
+from bench.report import ablation, paired
+from bench.tools import hf_check, micro, regress
 from models.checkpoint import save_checkpoint
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from models.transformer import ModelConfig, TokenModel
 from suites import collect
+from training import distill, interpolate, train
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "checkpoints"
@@ -309,9 +307,34 @@ MICRO_CASES = [
 ]
 
 
+PAIRED_CASES = [
+    ("not RUN:METHOD", ["nocolon", "{empty}:ar"], "'nocolon': expected RUN:METHOD — valid: a run folder or its"),
+    ("no episodes there", ["{empty}:ar@teacher", "{empty}:ar@teacher"], "no episodes file at"),
+    ("--boot 0", ["{empty}:ar", "{empty}:ar", "--boot", "0"], "--boot 0 is out of range — valid: an integer >= 1"),
+    ("one argument", ["{empty}:ar"], "the following arguments are required: b"),
+]
+ABLATION_CASES = [
+    ("a run without summary.csv", ["--suite", "metaworld", "--run", "{empty}", "--students", "student"],
+     "no summary.csv there — valid: a run folder written by bench.run"),
+    ("no --students", ["--suite", "metaworld", "--run", "{empty}"], "the following arguments are required: --students"),
+]
+HF_CHECK_CASES = [     # flags refused before `transformers` is needed: the same with or without the [hf] extra
+    ("--prefixes 0", ["--prefixes", "0"], "--prefixes 0 is out of range — valid: an integer >= 1"),
+    ("--weight-std 0", ["--weight-std", "0"], "--weight-std 0 is out of range — valid: a number > 0"),
+]
+REGRESS_CASES = [
+    ("unknown suite", ["check", "--suite", "atari"], "--suite 'atari' is not a suite with a shipped teacher — valid:"),
+    ("--tolerance 1", ["check", "--tolerance", "1"], "--tolerance 1 is out of range — valid: a number >= 0 and < 1"),
+    ("--every 0", ["record", "--every", "0"], "--every 0 is out of range"),
+    ("unknown subcommand", ["measure"], "command 'measure' is not a choice — valid: record, baseline, check"),
+]
+
+
 COMMANDS = {"bench.run": (bench_run.main, RUN_CASES), "training.train": (train.main, TRAIN_CASES),
             "training.distill": (distill.main, DISTILL_CASES), "training.interpolate": (interpolate.main, INTERP_CASES),
-            "suites.collect": (collect.main, COLLECT_CASES), "bench.tools.micro": (micro.main, MICRO_CASES)}
+            "suites.collect": (collect.main, COLLECT_CASES), "bench.tools.micro": (micro.main, MICRO_CASES),
+            "bench.report.paired": (paired.main, PAIRED_CASES), "bench.report.ablation": (ablation.main, ABLATION_CASES),
+            "bench.tools.hf_check": (hf_check.main, HF_CHECK_CASES), "bench.tools.regress": (regress.main, REGRESS_CASES)}
 ALL = [(cmd, *case) for cmd, (_, cases) in COMMANDS.items() for case in cases]
 
 
@@ -329,6 +352,10 @@ def test_refused(command, argv, needle, inputs, tmp_path, monkeypatch, capsys):
     ("training.interpolate", ["--suite", "metaworld", "--a", "{a}", "--b", "{c}", "--alpha", "0.5", "--out", "o"],
      "students of one teacher"),
     ("suites.collect", ["--suite", "metaworld", "--demos", "0"], "--demos 0 is out of range"),
+    ("bench.report.paired", ["{empty}:ar", "{empty}:ar"], "no episodes file at"),
+    ("bench.report.ablation", ["--suite", "metaworld", "--run", "{empty}", "--students", "student"], "no summary.csv"),
+    ("bench.tools.hf_check", ["--prefixes", "0"], "--prefixes 0 is out of range"),
+    ("bench.tools.regress", ["check", "--suite", "atari"], "is not a suite with a shipped teacher"),
 ])
 def test_each_command_refuses_in_one_line_from_the_shell(module, argv, needle, inputs, tmp_path):
     """As a user runs it: a fresh interpreter, no debug variable, stderr exactly one line, the directory untouched."""

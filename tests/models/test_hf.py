@@ -6,7 +6,6 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from conftest import importorskip_extra
 
 importorskip_extra("transformers")
