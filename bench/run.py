@@ -18,22 +18,31 @@ import sys
 import time
 from pathlib import Path
 
-from models.checkpoint import suite_names
-from common.cli import Parser, command, int_at_least, one_line, refusing
-from common.files import atomic_write_text
-
-from common.provenance import environment
 from bench.execution.executors import EXECUTORS, WorkersLost, connect, execute, make_units
 from bench.execution.journal import Journal, hold_run_folder, is_disk_full
-from bench.methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
-from bench.validate import (check_args, check_checkpoints_unchanged, check_executor, check_models, check_run_folder,
-                            checkpoint_hashes)
 from bench.execution.worker import WARMUP_CALLS, CheckpointChanged
+from bench.methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
+from bench.report.summary import write_summary
+from bench.validate import (
+    check_args,
+    check_checkpoints_unchanged,
+    check_executor,
+    check_models,
+    check_run_folder,
+    checkpoint_hashes,
+)
+from common.cli import Parser, command, int_at_least, one_line, refusing
+from common.files import atomic_write_text
+from common.provenance import environment
+from decoders import REGISTRY
+from models.checkpoint import suite_names
+from models.device import add_device_args, check_device
+from models.hf import ACTION_SPACES, HF_FORMAT
+from suites import SUITES, get_suite
 from suites.quiet import set_verbose
 
+
 def list_everything() -> str:
-    from decoders import REGISTRY
-    from suites import SUITES, get_suite
     lines = ["suites and tasks:"]
     for name in SUITES:
         try:
@@ -104,7 +113,6 @@ def parse_args(argv):
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--verbose", action="store_true",
                     help="also show robosuite's INFO and WARNING lines (dropped by default; its errors always show)")
-    from models.device import add_device_args
     add_device_args(ap, "every token model")
     ap.add_argument("--action-space", default="bins",
                     help="`transformers` models only: bins (logits restricted to the 256 action ids) | vocab (argmax "
@@ -228,7 +236,6 @@ def _run(a, argv, out: Path, suite, tasks, methods, checkpoints: dict, hashes: d
     if fault is not None:
         return _stopped(*fault, len(journal.episodes))
     if status == "complete":
-        from bench.report.summary import write_summary
         print(write_summary(out, meta, with_plots=not a.no_plots))
     return 0 if status == "complete" else 130
 
@@ -254,8 +261,6 @@ def _stopped(what: str, valid: str, saved: int | None = None) -> int:
 def check_model_options(a, methods) -> None:
     """--device / --dtype / --action-space, before any episode: a valid value, CUDA present when asked for, and the
     whole-vocabulary action space only on `transformers` checkpoints (ours have 256 action tokens, nothing else)."""
-    from models.device import check_device
-    from models.hf import ACTION_SPACES, HF_FORMAT
     check_device(a.device, a.dtype)
     if a.action_space not in ACTION_SPACES:
         raise ValueError(f"--action-space {a.action_space!r} is unknown; valid: {', '.join(ACTION_SPACES)}")

@@ -105,7 +105,7 @@ class HFConfig:
 
 def lm_config(cfg: HFConfig):
     """The transformers config of an LM built from scratch (random weights; nothing is downloaded)."""
-    import transformers as tf  # transformers: the optional [hf] extra, imported only where an HF model is used
+    import transformers as tf  # the optional [hf] extra: imported where an HF model is used
     common = dict(vocab_size=cfg.lm_vocab, bos_token_id=None, eos_token_id=None, pad_token_id=None)
     if cfg.family == "gpt2":
         return tf.GPT2Config(n_embd=cfg.d_model, n_layer=cfg.n_layers, n_head=cfg.n_heads, n_inner=cfg.ff_dim,
@@ -120,9 +120,7 @@ def lm_config(cfg: HFConfig):
 
 def build_lm(cfg: HFConfig, seed: int | None = 0):
     """Random weights from torch's global generator, seeded with `seed` first unless it is None (the caller seeded)."""
-    from transformers import (
-        AutoModelForCausalLM,  # transformers: the optional [hf] extra, imported only where an HF model is used
-    )
+    from transformers import AutoModelForCausalLM  # the optional [hf] extra: imported where an HF model is used
     if seed is not None:
         torch.manual_seed(seed)
     return AutoModelForCausalLM.from_config(lm_config(cfg), attn_implementation=cfg.attn)
@@ -275,9 +273,7 @@ class HFTokenModel(nn.Module):
     @staticmethod
     def select(state: HFCache, rows: torch.Tensor) -> HFCache:
         """A new cache holding only batch rows `rows` (Jacobi drops converged elements from the batch)."""
-        from transformers import (
-            DynamicCache,  # transformers: the optional [hf] extra, imported only where an HF model is used
-        )
+        from transformers import DynamicCache  # the optional [hf] extra: imported where an HF model is used
         kv = state.kv
         if hasattr(kv, "layers"):
             new = DynamicCache(ddp_cache_data=[tuple(t.index_select(0, rows) for t in _layer_kv(kv, i))
@@ -320,9 +316,7 @@ class HFTokenModel(nn.Module):
         return getattr(text, "max_position_embeddings", None) or getattr(text, "n_positions", 10**9)
 
     def _new_kv(self):
-        from transformers import (
-            DynamicCache,  # transformers: the optional [hf] extra, imported only where an HF model is used
-        )
+        from transformers import DynamicCache  # the optional [hf] extra: imported where an HF model is used
         kv = DynamicCache(config=self.lm.config)
         if any(getattr(layer, "is_sliding", False) for layer in getattr(kv, "layers", [])):
             raise ValueError("this LM has sliding-window cache layers, which cannot be rolled back exactly; "
@@ -510,16 +504,12 @@ def save_hf_checkpoint(path, model: HFTokenModel, action_tok, instr_tok, record:
 
 def _quiet():
     """No per-load / per-save progress bars from transformers in our logs and tables."""
-    from transformers.utils import (
-        logging,  # transformers: the optional [hf] extra, imported only where an HF model is used
-    )
+    from transformers.utils import logging  # the optional [hf] extra: imported where an HF model is used
     logging.disable_progress_bar()
 
 
 def load_hf_lm(path, cfg: HFConfig):
-    from transformers import (
-        AutoModelForCausalLM,  # transformers: the optional [hf] extra, imported only where an HF model is used
-    )
+    from transformers import AutoModelForCausalLM  # the optional [hf] extra: imported where an HF model is used
     _quiet()
     return AutoModelForCausalLM.from_pretrained(str(path), attn_implementation=cfg.attn, local_files_only=True)
 
