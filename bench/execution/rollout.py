@@ -76,7 +76,10 @@ class Episode:
     def take(self, chunk) -> None:
         """The chunk the policy returned for the current observation (its record in policy.last)."""
         rec = self.policy.last or {}
-        self.decodes.append({"step": self.steps, **{k: _plain(rec.get(k)) for k in DECODE_FIELDS}})
+        # a decoder's own records (DecodeResult.extra: speculative's accepted tokens, draft time) as columns of its
+        # rows; the common fields win a name clash
+        extra = {k: _plain(v) for k, v in (rec.get("extra") or {}).items()}
+        self.decodes.append({"step": self.steps, **extra, **{k: _plain(rec.get(k)) for k in DECODE_FIELDS}})
         if self.trace is not None and rec.get("tokens"):
             self.trace.decode(self.steps, rec)
         self.queue = list(chunk)
@@ -121,8 +124,9 @@ def run_episode(env, policy, task, seed: int, trace=None, max_steps: int | None 
 
 def _check_finite(obs: dict, step: int) -> None:
     """A simulator that returns NaN or inf fails its episode here, with the reason, instead of feeding the policy
-    garbage for the rest of it (outside the policy's timed calls; frames are integers and need no check)."""
-    for k, v in obs.items():
+    garbage for the rest of it (outside the policy's timed calls). Frames are integers and need no check: only the
+    values already there are read (`dict.items`), so an env that renders its cameras on demand renders nothing here."""
+    for k, v in (dict.items(obs) if isinstance(obs, dict) else obs.items()):
         if isinstance(v, np.ndarray) and v.dtype.kind == "f" and not np.isfinite(v).all():
             raise ValueError(f"the environment returned a non-finite (NaN/inf) observation {k!r} at step {step}")
 

@@ -372,18 +372,22 @@ def test_collect_without_images_records_low_dim_only(tmp_path):
         collect("libero_long", [name], 2, out, progress=False)
 
 
-def test_robosuite_import_chatter_is_dropped_but_real_warnings_pass():
-    """A fresh interpreter importing the suite's scene prints none of robosuite's five setup warnings; a robosuite
-    warning of any other text still reaches stderr."""
+@pytest.mark.parametrize("verbose", ["0", "1"])
+def test_robosuite_import_chatter_is_dropped_but_real_warnings_pass(verbose):
+    """A fresh interpreter importing the suite's scene prints none of robosuite's five setup warnings, even with
+    --verbose (VLA_VERBOSE=1); robosuite's other warnings reach stderr with --verbose only, its errors always."""
+    import os
     import subprocess
     import sys
     code = ("import suites.libero_long.scene\n"
             "from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER as L\n"
-            "L.warning('a real warning')\n")
-    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stderr
+            "L.warning('a real warning')\n"
+            "L.error('a real error')\n")
+    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "VLA_VERBOSE": verbose}).stderr
     for chatter in ("macro file", "robosuite_models", "mink"):
         assert chatter not in err, err
-    assert "a real warning" in err
+    assert ("a real warning" in err) == (verbose == "1") and "a real error" in err
 
 
 def test_camera_pipeline_at_another_frame_size(tmp_path, capsys):
