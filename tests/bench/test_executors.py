@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import importorskip_extra
 
 from bench import run as bench_run
 
@@ -25,7 +26,7 @@ def outcomes(folder):
 
 @pytest.fixture(scope="module")
 def cluster():
-    ray = pytest.importorskip("ray")
+    ray = importorskip_extra("ray")
     ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
     yield ray
     ray.shutdown()
@@ -106,7 +107,7 @@ def test_executor_refusals(args, needle, capsys):
     ("nowhere", "--address nowhere is not an address — valid: HOST:PORT"),
 ])
 def test_bad_address_is_refused_before_anything_is_written(address, needle, capsys, tmp_path):
-    pytest.importorskip("ray")
+    importorskip_extra("ray")
     out = tmp_path / "x"
     assert bench_run.main(["--workers", "1", "--executor", "ray", "--address", address, "--out", str(out)]) == 2
     assert needle in capsys.readouterr().err and not out.exists()
