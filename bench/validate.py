@@ -13,6 +13,7 @@ from pathlib import Path
 
 from bench.execution.executors import RAY_INSTALL, ray_available
 from bench.execution.policy import check_execute
+from bench.execution.worker import named_models, second_key
 from common.cli import Refused, output_path, refusal, refusing
 from common.files import folder_sha256
 from decoders import get_decoder
@@ -107,27 +108,62 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
 
 def check_models(suite, methods, execute: int | None) -> dict[str, str]:
     """Load each method's checkpoint once, resolve its decoder's options against it and the execution horizon
-    against its chunk. -> {method label: the checkpoint folder validated} for the workers to load."""
-    models, folders = {}, {}
+    against its chunk; load each second model its decoder names (speculative's draft) and check that it fits.
+    -> {method label (a second model's: second_key(label, option)): the checkpoint folder validated} for the
+    workers to load (and for meta.json's checkpoint_sha256)."""
+    loaded, folders = {}, {}
+
+    def load(label: str, name: str, role: str):
+        path = checkpoint_path(suite.name, name)
+        if not path.is_dir():
+            shipped = sorted(p.parent.name for p in (SHIPPED / suite.name).glob("*/config.json"))
+            raise Refused(f"method {label}: {role} {name!r} is neither a checkpoint shipped for suite "
+                          f"{suite.name!r} nor a folder", f"{', '.join(shipped)}, or a checkpoint folder")
+        key = path.resolve()
+        with refusing(f"method {label}: "):
+            if key not in loaded:
+                loaded[key] = load_checkpoint(key, suite=suite.name, action_dim=suite.action_dim)
+        return key, loaded[key]
+
     for m in methods:
         if m.policy != "token":
             continue
-        path = checkpoint_path(suite.name, m.model)
-        if not path.is_dir():
-            shipped = sorted(p.parent.name for p in (SHIPPED / suite.name).glob("*/config.json"))
-            raise Refused(f"method {m.label}: model {m.model!r} is neither a checkpoint shipped for suite "
-                          f"{suite.name!r} nor a folder", f"{', '.join(shipped)}, or a checkpoint folder")
-        key = path.resolve()
-        with refusing(f"method {m.label}: "):
-            if key not in models:
-                models[key] = load_checkpoint(key, suite=suite.name, action_dim=suite.action_dim)[0]
-        model = models[key]
+        key, own = load(m.label, m.model, "model")
+        model = own[0]
         resolve_on(model, m.decoder, m.opts, f"method {m.label}", m.model)
         if execute is not None:
             with refusing():
                 check_execute(execute, model.cfg.chunk, m.label)
         folders[m.label] = str(key)
+        for option, name in named_models(m).items():
+            second_folder, second = load(m.label, name, option)
+            check_fits(own, second, f"method {m.label}: {option} {name} does not fit model {m.model}")
+            folders[second_key(m.label, option)] = str(second_folder)
     return folders
+
+
+# what a second model must share with the method's model to read its prefix and speak its tokens
+PREFIX_FIELDS = ("instr_len", "instr_vocab", "state_dim", "proprio_dim", "object_slots", "object_cols", "image_size",
+                 "wrist_size", "prev_action", "perceive")
+
+
+def check_fits(own, second, who: str) -> None:
+    """A second model (speculative's draft) decodes the same tokens from the same prefix as the method's model:
+    tokens per chunk, vocabulary, action tokenizer (bins and statistics), instruction tokenizer and prefix inputs.
+    `own`, `second`: load_checkpoint's (model, action tokenizer, instruction tokenizer, config)."""
+    (a, _, _, ca), (b, _, _, cb) = own, second
+    pairs = [("tokens per chunk", a.tokens_per_chunk, b.tokens_per_chunk), ("vocabulary", a.vocab_size, b.vocab_size)]
+    pairs += [(f, ca["model"].get(f) or None, cb["model"].get(f) or None) for f in PREFIX_FIELDS]
+    for what, x, y in pairs:
+        if x != y:
+            raise Refused(f"{who}: {what} {y} vs {x}", VALID_SECOND)
+    for what in ("action_tokenizer", "instruction_tokenizer"):
+        if ca[what] != cb[what]:
+            raise Refused(f"{who}: another {what.replace('_', ' ')} (bins, statistics or vocabulary)", VALID_SECOND)
+
+
+VALID_SECOND = ("a model with the method's tokens per chunk, vocabulary, action and instruction tokenizers and "
+                "prefix inputs (e.g. a student distilled from it), or a decoder option that names none (draft=prev)")
 
 
 def checkpoint_hashes(folders: dict[str, str]) -> dict[str, str]:

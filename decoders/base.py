@@ -7,8 +7,9 @@ declared with types and checks, so an unknown decoder or a bad option fails befo
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
@@ -23,6 +24,9 @@ class DecodeResult:
     converged: torch.Tensor | None = None      # (B,) bool, iterative decoders only
     prefill_logits: torch.Tensor | None = None  # the prefill's logits, set by Decoder.run after its clock stops (a
                                                # caller's check of them, e.g. for NaN, costs no decoder time)
+    extra: dict | None = None                  # a decoder's own per-call records, name -> (B,) tensor (one value per
+                                               # batch row) or a number (the whole call's); the policy copies them
+                                               # into each call's decode row (speculative: accepted tokens, draft time)
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,11 @@ class Option:
     check: Callable[[Any], bool] | None = None
     valid: str = ""                            # human-readable description of valid values
     help: str = ""
+    # a model-valued option: its value names a second model (a checkpoint name or folder, as after a method's @) that
+    # the driver loads and checks like the method's own and the decoder receives loaded in its place (speculative's
+    # draft); `words` are the values that name no model (speculative's `prev`)
+    model: bool = False
+    words: tuple[str, ...] = ()
 
 
 @dataclass
@@ -55,7 +64,9 @@ class Decoder:
         for key, opt in self.options.items():
             val = given.get(key, opt.default)
             if val is not None:
-                if opt.type is int:
+                if opt.model and not isinstance(val, str):     # the loaded model in place of its name
+                    wrong = not hasattr(val, "prefill")
+                elif opt.type is int:
                     wrong = isinstance(val, bool) or not isinstance(val, int)
                 elif opt.type is float:
                     wrong = isinstance(val, bool) or not isinstance(val, (int, float))
@@ -63,13 +74,19 @@ class Decoder:
                 else:
                     wrong = not isinstance(val, opt.type)
                 if wrong:
-                    raise ValueError(f"{self.name}: option {key}={val!r} must be {opt.type.__name__}; "
-                                     f"valid: {opt.valid}")
+                    raise ValueError(f"{self.name}: option {key}={val!r} must be "
+                                     f"{'a model name' if opt.model else opt.type.__name__}; valid: {opt.valid}")
                 ok = opt.check(val, model) if opt.check is not None else True
                 if not ok:
                     raise ValueError(f"{self.name}: option {key}={val!r} is invalid; valid: {opt.valid}")
             out[key] = val
         return out
+
+    def named_models(self, options: dict) -> dict[str, str]:
+        """The second models `options` (resolved: defaults filled in) name: model-valued option -> model name, for
+        the driver to load; {} for a decoder that needs none."""
+        return {k: v for k, v in options.items() if k in self.options and self.options[k].model
+                and isinstance(v, str) and v not in self.options[k].words}
 
     def run(self, model, prefix: dict, n: int | None = None, validate: bool = True, previous=None, carry=None,
             **options):

@@ -243,10 +243,21 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
             p.last["agreement_ar"], p.last["action_l1_ar"] = float(agree[i]), float(l1[i])
         if "reused" in p._carry:
             p.last["reused_tokens"] = p._carry["reused"]
+        if res.extra:                      # the decoder's own records (speculative: accepted tokens, draft time)
+            p.last["extra"] = {k: _row_value(v, i) for k, v in res.extra.items()}
         p._calls += 1
         p._prev = np.asarray(actions[i, -1], dtype=np.float32).copy()
         p._prev_tokens = res.tokens[i:i + 1]
     return list(actions)
+
+
+def _row_value(v, i: int):
+    """Batch row i's value of a decoder's extra record: one value per row (a tensor or list), or the call's number."""
+    if isinstance(v, torch.Tensor):
+        return v.item() if v.ndim == 0 else v[i].item()
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return v[i].item() if hasattr(v[i], "item") else v[i]
+    return v
 
 
 def stack_prefixes(prefixes: list[dict]) -> dict:

@@ -43,8 +43,23 @@ def ensure_worker(cfg: dict) -> None:
         init_worker(cfg)
 
 
+def second_key(label: str, option: str) -> str:
+    """The key of a method's second model (speculative's draft) beside the method's own label in the checkpoint
+    folders and hashes the driver hands the workers (and meta.json's checkpoint_sha256): 'LABEL OPTION'."""
+    return f"{label} {option}"
+
+
+def named_models(method) -> dict[str, str]:
+    """Option -> model name of the second models the method's decoder names (defaults included)."""
+    if method.policy != "token":
+        return {}
+    dec = get_decoder(method.decoder)
+    return dec.named_models(dec.resolve(None, **method.opts))
+
+
 def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None = None, folder: str | None = None,
-                 device: str = "cpu", dtype: str = "float32", action_space: str = "bins"):
+                 device: str = "cpu", dtype: str = "float32", action_space: str = "bins",
+                 second_folders: dict[str, str] | None = None):
     if method.policy == "expert":
         return ExpertPolicy()
     if method.policy == "random":
@@ -56,7 +71,20 @@ def build_policy(method, suite, check_ar: bool, seed: int, execute: int | None =
                                            attn="eager" if method.decoder == "fastv" else None)
     if getattr(model, "is_hf", False):
         model.action_space = action_space
-    return TokenPolicy(model, atok, itok, method.decoder, method.opts, check_ar=check_ar, seed=seed,
+    # a second model the decoder names (speculative's draft) goes to it loaded, in place of its name; loaded once per
+    # worker and folder, however many methods share it (as the method's own model is, once per method)
+    second = {}
+    for option, name in named_models(method).items():
+        where = (second_folders or {}).get(option) or str(checkpoint_path(suite.name, name))
+        cache = _W.setdefault("second_models", {})
+        if (where, device, dtype, action_space) not in cache:
+            other = load_checkpoint(where, suite=suite.name, action_dim=suite.action_dim, device=device,
+                                    dtype=DTYPES[dtype])[0]
+            if getattr(other, "is_hf", False):
+                other.action_space = action_space
+            cache[(where, device, dtype, action_space)] = other
+        second[option] = cache[(where, device, dtype, action_space)]
+    return TokenPolicy(model, atok, itok, method.decoder, {**method.opts, **second}, check_ar=check_ar, seed=seed,
                        name=method.label, execute=execute)
 
 
@@ -65,28 +93,33 @@ class CheckpointChanged(RuntimeError):
     (its rows would mix two models under one label)."""
 
 
-def _check_checkpoint(method, folder: str | None) -> None:
-    """The checkpoint folder this worker is about to load has the sha256 the driver recorded (meta.json); each
-    folder is hashed once per worker process and run, however many methods share it."""
-    expected = _W["cfg"].get("checkpoint_sha256", {}).get(method.label)
+def _check_checkpoint(key: str, folder: str | None, who: str) -> None:
+    """The checkpoint folder this worker is about to load (a method's, key its label; or a second model's, key
+    second_key(label, option)) has the sha256 the driver recorded (meta.json); each folder is hashed once per worker
+    process and run, however many methods share it."""
+    expected = _W["cfg"].get("checkpoint_sha256", {}).get(key)
     if not expected or not folder:
         return
     hashes = _W.setdefault("hashes", {})
     if folder not in hashes:
         hashes[folder] = folder_sha256(folder)
     if hashes[folder] != expected:
-        raise CheckpointChanged(f"the checkpoint of method {method.label} ({folder}) changed on disk after the run "
+        raise CheckpointChanged(f"the checkpoint of {who} ({folder}) changed on disk after the run "
                                 f"started (sha256 {expected[:12]} then, {hashes[folder][:12]} now)")
 
 
 def _policy(mi: int):
     cfg, method = _W["cfg"], _W["cfg"]["methods"][mi]
     if mi not in _W["policies"]:
+        folders = cfg.get("checkpoints", {})
+        second = {option: folders.get(second_key(method.label, option)) for option in named_models(method)}
         if method.policy == "token":
-            _check_checkpoint(method, cfg.get("checkpoints", {}).get(method.label))
+            _check_checkpoint(method.label, folders.get(method.label), f"method {method.label}")
+            for option, folder in second.items():
+                _check_checkpoint(second_key(method.label, option), folder, f"the {option} of method {method.label}")
         _W["policies"][mi] = build_policy(method, _W["suite"], cfg["check_ar"], cfg["seed"], cfg.get("execute"),
-                                          cfg.get("checkpoints", {}).get(method.label),
-                                          cfg["device"], cfg["dtype"], cfg["action_space"])
+                                          folders.get(method.label), cfg["device"], cfg["dtype"], cfg["action_space"],
+                                          {k: v for k, v in second.items() if v})
     return _W["policies"][mi]
 
 

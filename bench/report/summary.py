@@ -39,7 +39,14 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 # decoders whose prefill call already decodes (one_forward's fused first pass): the time after their prefill is not
 # their decode, so the decode-only columns do not apply to them (blank, not a number: it read 44x)
-NO_DECODE_ONLY = ("one_forward",)
+NO_DECODE_ONLY = ("one_forward", "speculative")
+
+
+# the speculative columns (decoders/speculative.py), under the table of a run that has such a row
+SPECULATIVE_NOTE = ("Speculative rows: iterations = the target's verification passes (the first, fused with its "
+                    "prefill, counts as one); accepted/verification = draft (or guess) tokens the target accepted, "
+                    "summed over calls, / its verification passes (the target's own token at each rejection not "
+                    "counted); draft ms = the draft's median time per call, inside the call's latency.")
 
 
 def in_run_order(labels, given=None, ar=()) -> list:
@@ -81,6 +88,10 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame, order=None) -> pd.DataFr
         if "agreement_ar" in dd and dd["agreement_ar"].notna().any():
             row["agreement_ar"] = dd["agreement_ar"].mean()
             row["action_l1_ar"] = dd["action_l1_ar"].mean()
+        if "accepted" in dd and dd["accepted"].notna().any():      # speculative: guess tokens accepted per target
+            acc = dd[dd["accepted"].notna()]                       # verification (Spec-Bench's mean accepted tokens)
+            row["accepted_per_verification"] = acc["accepted"].sum() / acc["iterations"].sum()
+            row["draft_ms"] = 1e3 * acc["draft_s"].median()
         rows.append(row)
     t = pd.DataFrame(rows)
     base = t[(t["decoder"] == "ar") & (t["model"] == "teacher")]
@@ -113,9 +124,11 @@ def task_table(eps: pd.DataFrame, order=None, tasks=None) -> pd.DataFrame:
 def to_markdown(t: pd.DataFrame) -> str:
     has_agree = "agreement_ar" in t
     has_ceiling = "ceiling_share" in t and t["ceiling_share"].notna().any()
+    has_spec = "accepted_per_verification" in t
     head = ["method", "model", "tok/s mean", "min", "max", "speedup", "tok/s decode-only", "speedup decode-only",
             "chunk Hz", "action Hz", "iterations", "fixed", "fixed|in", "success [95% CI]", "subgoals", "episodes"] + \
-        (["% of ceiling"] if has_ceiling else []) + (["agreement ar"] if has_agree else [])
+        (["% of ceiling"] if has_ceiling else []) + (["agreement ar"] if has_agree else []) + \
+        (["accepted/verification", "draft ms"] if has_spec else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.itertuples():
         cells = [r.method, r.model, cell(r.tok_s_mean), cell(r.tok_s_min), cell(r.tok_s_max),
@@ -128,6 +141,8 @@ def to_markdown(t: pd.DataFrame) -> str:
             cells.append(cell(100 * r.ceiling_share, ".0f", "%"))
         if has_agree:
             cells.append(cell(getattr(r, "agreement_ar"), ".3f"))
+        if has_spec:
+            cells += [cell(r.accepted_per_verification, ".2f"), cell(r.draft_ms, ".2f")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -250,6 +265,8 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
     parts = [f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)"
              + (f", executing the first {c['execute']} action(s) of each chunk" if c.get("execute") else ""),
              to_markdown(t)]
+    if "accepted_per_verification" in t:
+        parts.append(SPECULATIVE_NOTE)
     errors = error_line(eps, t)
     if errors:
         parts.append(errors)

@@ -29,6 +29,9 @@ LL_TASK = "stack_three_cubes"
 CAMERA = ["--suite", "libero_long", "--model", "teacher_perceived_v5_img", "--tasks", LL_TASK, "--episodes", "1"]
 TOKENS = {"frontier.png", "iterations_hist.png"}
 SIGMA = TOKENS | {"speedup_success_vs_sigma.png"}
+# speculative decoding with each draft the issue names (decoders/speculative.py), checked against AR on every call
+SPECULATIVE = ("ar@teacher", "speculative(draft=student)@teacher", "speculative(draft=student_fused)@teacher",
+               "speculative(draft=prev)@teacher")
 HEADLINE = ("ar@teacher", "jacobi(init=prev)@teacher", "ceed(sigma=1)@student", "one_forward(sigma=1)@student_fused")
 
 
@@ -74,6 +77,8 @@ def matrix() -> list[Command]:
     # `make bench SUITE=libero_long`, cut to one task and one episode
     cmds.append(Command("make bench SUITE=libero_long", ("--suite", "libero_long", "--preset", "bench", "--episodes",
                                                          "1", "--workers", "0", "--tasks", LL_TASK), frozenset(SIGMA)))
+    cmds.append(Command("speculative drafts --check-ar", (*MW, "--methods", *SPECULATIVE, "--check-ar"),
+                        frozenset(TOKENS)))
     cmds.append(Command("DESIGN early_exit --sigma 8", ("--decoder", "early_exit", "--sigma", "8", "--tasks", "reach",
                                                         "--episodes", "1"), frozenset(SIGMA)))
     for argv in readme_commands():
@@ -156,6 +161,25 @@ def test_tables_keep_the_run_order_with_ar_first_and_bench_holds_the_headline_ro
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[6] == "" and cells[7] == "" and cells[5].endswith("x"), cells
         assert (out / "table7.md").is_file()                # the student_fused row is no third model for Table 7
+
+
+@pytest.mark.slow
+def test_speculative_at_r0_agrees_with_ar_on_every_call_and_hashes_its_drafts(runs):
+    proc, out = runs(by_id("speculative drafts --check-ar"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = pd.read_csv(out / "summary.csv").set_index("method")
+    assert summary.loc[list(SPECULATIVE), "agreement_ar"].eq(1.0).all(), summary["agreement_ar"]
+    spec = list(SPECULATIVE[1:])
+    assert summary.loc[spec, "accepted_per_verification"].gt(0).all()
+    assert pd.isna(summary.loc[spec, "tok_s_decode_mean"]).all()        # its prefill verifies: no decode-only cells
+    decs = pd.read_parquet(out / "decodes.parquet")
+    rows = decs[decs["method"].isin(spec)]
+    assert rows["accepted"].le(rows["tokens"]).all() and rows["iterations"].ge(1).all()
+    drafted = rows["method"] != "speculative(draft=prev)@teacher"
+    assert rows.loc[drafted, "draft_s"].gt(0).all() and rows.loc[~drafted, "draft_passes"].eq(0).all()
+    hashes = json.loads((out / "meta.json").read_text())["checkpoint_sha256"]
+    assert set(hashes) == {*SPECULATIVE, *(f"{m} draft" for m in SPECULATIVE[1:3])}, hashes
+    assert hashes["speculative(draft=student)@teacher draft"] != hashes["speculative(draft=student_fused)@teacher draft"]
 
 
 def test_token_reuse_on_metaworld_is_refused_in_one_line(tmp_path):

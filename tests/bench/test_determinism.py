@@ -2,21 +2,39 @@
 --workers 2 and at --batch-envs 4 give the same episode outcomes and, call for call, the same token ids and
 iterations (an episode's seed and each call's initial-guess seed depend on the episode, not on the worker, the
 order or the batch). One tiny run of all the methods together per setting."""
+import numpy as np
 import pandas as pd
 import pytest
+import torch
+from conftest import tiny_model
 
 from bench import run as bench_run
 from decoders import REGISTRY
+from models.checkpoint import save_checkpoint
+from models.tokenizers import ActionTokenizer, InstructionTokenizer
 
 # each registered decoder as it runs on the tiny 2-layer model (FastV's default layer k=2 needs 3 layers)
 ON_METAWORLD = {"ar": "ar", "early_exit": "early_exit", "fastv": "fastv(k=1)", "jacobi": "jacobi",
-                "jacobi_commit": "jacobi_commit", "one_forward": "one_forward", "relaxed": "relaxed"}
+                "jacobi_commit": "jacobi_commit", "one_forward": "one_forward", "relaxed": "relaxed",
+                "speculative": "speculative(draft={draft})"}    # a second tiny model of other weights drafts
 NEEDS_CAMERA = {"token_reuse"}          # reuses camera tokens, which no Meta-World model has
 EPISODE = ["method", "task", "episode"]
 
 
-def run(tiny_ckpt, out, *more) -> int:
-    methods = [f"{spec}@{tiny_ckpt}" for spec in ON_METAWORLD.values()] + ["random"]
+@pytest.fixture(scope="module")
+def tiny_draft(tmp_path_factory):
+    """The tiny checkpoint's shape and tokenizers with other weights: a draft that is sometimes wrong."""
+    torch.manual_seed(1)
+    model = tiny_model()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return save_checkpoint(tmp_path_factory.mktemp("draft") / "tiny_draft", model,
+                           ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0)), InstructionTokenizer(max_len=12))
+
+
+def run(tiny_ckpt, tiny_draft, out, *more) -> int:
+    methods = [f"{spec.format(draft=tiny_draft)}@{tiny_ckpt}" for spec in ON_METAWORLD.values()] + ["random"]
     return bench_run.main(["--suite", "metaworld", "--no-plots", "--tasks", "reach", "--episodes", "4",
                            "--out", str(out), "--methods", *methods, *more])
 
@@ -34,9 +52,9 @@ def calls(folder) -> list:
 
 
 @pytest.fixture(scope="module")
-def first(tiny_ckpt, tmp_path_factory):
+def first(tiny_ckpt, tiny_draft, tmp_path_factory):
     out = tmp_path_factory.mktemp("determinism") / "first"
-    assert run(tiny_ckpt, out, "--workers", "1") == 0
+    assert run(tiny_ckpt, tiny_draft, out, "--workers", "1") == 0
     return out
 
 
@@ -58,8 +76,8 @@ def test_the_first_run_has_every_method_with_token_ids(first):
 
 @pytest.mark.parametrize("setting", [["--workers", "1"], ["--workers", "2"], ["--workers", "1", "--batch-envs", "4"]],
                          ids=["again", "workers2", "batch4"])
-def test_the_same_command_gives_the_same_run(tiny_ckpt, first, tmp_path, setting):
+def test_the_same_command_gives_the_same_run(tiny_ckpt, tiny_draft, first, tmp_path, setting):
     out = tmp_path / "run"
-    assert run(tiny_ckpt, out, *setting) == 0
+    assert run(tiny_ckpt, tiny_draft, out, *setting) == 0
     assert outcomes(out) == outcomes(first)
     assert calls(out) == calls(first)
