@@ -221,7 +221,7 @@ def _stop(pool) -> None:
 
 def ray_available() -> bool:
     try:
-        import ray  # noqa: F401
+        import ray  # noqa: F401  (the optional [ray] extra: is it installed?)
     except ImportError:
         return False
     return True
