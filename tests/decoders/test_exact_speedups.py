@@ -17,7 +17,9 @@ from models.tokenizers import ActionTokenizer, InstructionTokenizer
 CASES = [("ar", {}), ("jacobi", {}), ("jacobi", {"init": "zeros"}), ("early_exit", {"sigma": 1}),
          ("early_exit", {"sigma": 2}), ("fastv", {"k": 2, "ratio": 0.5}), ("fastv", {"k": 1, "ratio": 0.0}),
          ("one_forward", {}), ("one_forward", {"sigma": 3}), ("relaxed", {"tau": 0}), ("relaxed", {"tau": 3}),
-         ("jacobi_commit", {}), ("token_reuse", {"threshold": 2.0})]
+         ("jacobi_commit", {}), ("token_reuse", {"threshold": 2.0}), ("speculative", {"draft": "prev"}),
+         ("speculative", {"draft": "prev", "then": "draft"}), ("speculative", {"draft": "self"}),
+         ("speculative", {"draft": "self", "then": "draft", "r": 1})]
 
 
 def with_instruction_kv(model, prefix):
@@ -42,6 +44,8 @@ def test_instruction_cache_changes_no_output_float64(models64, name, opts):
         for batch, seed in [(1, s) for s in range(4)] + [(4, 10 + s) for s in range(3)]:
             pre = random_prefix(m.cfg, batch, seed)
             o = {**opts, **({"seed": seed} if dec.iterative else {})}
+            if o.get("draft") == "self":              # a loaded draft: its own instruction cache rides in the carry
+                o["draft"] = m
             carry = (lambda: {"carry": [{} for _ in range(batch)]}) if dec.carries else dict
             plain, _, _ = dec.run(m, pre, **o, **carry())
             cached, _, _ = dec.run(m, with_instruction_kv(m, pre), **o, **carry())
