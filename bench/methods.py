@@ -14,6 +14,7 @@ from pathlib import Path
 from decoders import REGISTRY, get_decoder
 from models.checkpoint import SHIPPED, checkpoint_path, shipped_path, suite_names
 
+DIFFUSION = "diffusion"      # the checkpoint name of a suite's discrete-diffusion policy
 ALIASES = {"consistency": ("jacobi", {}, "student"), "ceed": ("early_exit", {"sigma": 16}, "student")}
 
 
@@ -54,7 +55,7 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
         rec = json.loads(ck.read_text()).get("record", {})
         kind = rec.get("kind", "?")
         words = [kind]
-        if kind == "teacher":
+        if kind in ("teacher", "diffusion"):
             hyper = rec.get("hyper", {})
             words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
                          f"{rec.get('n_demos')} demonstrations"
@@ -117,6 +118,13 @@ def make_method(suite: str, decoder: str, options: dict | None = None, model: st
             model = default_model
     elif decoder not in REGISTRY:
         raise KeyError(f"unknown decoder {decoder!r}; valid: {', '.join(sorted([*REGISTRY, *ALIASES]))}")
+    if model is None and get_decoder(decoder).attention == "chunk":
+        # a discrete-diffusion decoder decodes the suite's diffusion policy (a chunk-attention model), not the teacher
+        if not has_student(suite, DIFFUSION):
+            raise FileNotFoundError(f"decoder {decoder!r} needs a discrete-diffusion policy of suite {suite!r} "
+                                    f"({checkpoint_path(suite, DIFFUSION)}); valid: one trained with `python -m "
+                                    f"training.train --suite {suite} --objective mask`, or {decoder}@FOLDER")
+        model = DIFFUSION
     if model is None:
         model = "student" if decoder == "early_exit" and has_student(suite) else "teacher"
     get_decoder(decoder).resolve(None, **options)        # fail fast on bad options, before any episode runs
@@ -174,6 +182,8 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
         if has_student(suite, "student_fused") and teacher == student_teacher(suite, "student_fused"):
             ms.append(make_method(suite, "one_forward", {"sigma": 1}, "student_fused"))
         return ms
+    if name == "frontier":
+        return frontier_methods(suite, teacher or "teacher")
     if name == "table7":
         if not has_student(suite):
             raise FileNotFoundError(f"preset table7 needs the student of suite {suite!r}; valid: a suite that ships "
@@ -184,4 +194,29 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
             ms.append(make_method(suite, "jacobi", model=model))
             ms += [make_method(suite, "early_exit", {"sigma": s}, model) for s in (16, 12, 8, 4, 3, 2, 1)]
         return [make_method(suite, "ar", model=teacher)] + ms
-    raise KeyError(f"unknown preset {name!r}; valid: bench, table7")
+    raise KeyError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+
+
+PRESETS = ("bench", "frontier", "table7")
+
+
+def frontier_methods(suite: str, teacher: str) -> list[Method]:
+    """frontier: every decoder family beside AR on the same episodes, each at 1, 2 and 4 forward calls per chunk
+    where it can be (bench.report.calls counts them), and the exact decoders at their best: AR; Jacobi and
+    speculative decoding from the previous chunk (exact); speculative with the CEED student drafting; CEED at sigma
+    1 and 3 (2 and 4 calls); one_forward on the fused student at sigma 1, 2, 4 (1, 2, 4 calls); and the discrete-
+    diffusion policy: parallel (1 call), mask_predict at 2 and 4 steps, block_diffusion over blocks of 2 time steps
+    in one call each (2 calls) and of 1 step (4 calls). A family whose checkpoint the suite lacks is left out."""
+    ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", {"init": "prev"}, teacher),
+          make_method(suite, "speculative", {"draft": "prev"}, teacher)]
+    if has_student(suite) and teacher == student_teacher(suite):
+        ms += [make_method(suite, "speculative", {"draft": "student"}, teacher),
+               make_method(suite, "ceed", {"sigma": 1}), make_method(suite, "ceed", {"sigma": 3})]
+    if has_student(suite, "student_fused") and teacher == student_teacher(suite, "student_fused"):
+        ms += [make_method(suite, "one_forward", {"sigma": s}, "student_fused") for s in (1, 2, 4)]
+    if has_student(suite, DIFFUSION):
+        ms += [make_method(suite, "parallel", model=DIFFUSION),
+               *[make_method(suite, "mask_predict", {"steps": k}, DIFFUSION) for k in (2, 4)],
+               make_method(suite, "block_diffusion", {"block": 2, "steps": 1}, DIFFUSION),
+               make_method(suite, "block_diffusion", {"block": 1, "steps": 1}, DIFFUSION)]
+    return ms

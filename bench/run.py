@@ -20,18 +20,20 @@ from pathlib import Path
 
 from bench.execution.executors import EXECUTORS, WorkersLost, connect, execute, make_units
 from bench.execution.journal import Journal, hold_run_folder, is_disk_full
+from bench.execution.latency import ALIGNS, EXECUTIONS, load_profiles
 from bench.execution.worker import WARMUP_CALLS, CheckpointChanged
 from bench.methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
 from bench.report.summary import write_summary
 from bench.validate import (
     check_args,
     check_checkpoints_unchanged,
+    check_clock_args,
     check_executor,
     check_models,
     check_run_folder,
     checkpoint_hashes,
 )
-from common.cli import Parser, command, int_at_least, one_line, refusing
+from common.cli import Parser, command, int_at_least, number_in, one_line, refusing
 from common.files import atomic_write_text
 from common.provenance import environment
 from decoders import REGISTRY
@@ -57,7 +59,13 @@ def list_everything() -> str:
     lines.append("  consistency: jacobi on the suite's `student` (CEED without exit); ceed: early_exit on the `student`, "
                  "at the suite's default exit point (below; the seed's is 16)")
     lines.append("  expert, random: the scripted expert / uniform random actions (same policy interface)")
-    lines.append("presets: bench (the comparison table), table7 (exit points x teacher/student)")
+    lines.append("presets: bench (the comparison table), frontier (every decoder family at 1, 2 and 4 forward calls "
+                 "per chunk, beside AR), table7 (exit points x teacher/student)")
+    lines.append("latency profiles (--latency profile:NAME; bench/execution/latency_profiles.json):")
+    for name, prof in load_profiles().items():
+        lines.append(f"  {name}{f' ({prof.suite} only)' if prof.suite else ''}: prefill {1e3 * prof.prefill_s:.1f} "
+                     f"ms, step {1e3 * prof.step_s:.1f} ms, block {1e3 * prof.block_s:.1f} ms; "
+                     f"{prof.source[:90]}...")
     lines.append("checkpoints shipped (--model NAME or 'METHOD@NAME'):")
     shipped = shipped_checkpoints()
     for suite in SUITES:
@@ -77,7 +85,7 @@ def parse_args(argv):
     ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="metaworld")
     ap.add_argument("--decoder", help="a decoder, consistency, ceed, expert or random (see --list; default ar)")
-    ap.add_argument("--preset", help="a list of methods instead of one decoder: bench | table7")
+    ap.add_argument("--preset", help="a list of methods instead of one decoder: bench | frontier | table7")
     ap.add_argument("--methods", nargs="+", metavar="METHOD",
                     help="explicit methods, as the tables label them: 'ar@teacher' 'early_exit(sigma=8)@student' "
                          "'jacobi@PATH' (quote the parentheses)")
@@ -106,6 +114,20 @@ def parse_args(argv):
     ap.add_argument("--execute", type=int_at_least(1, ", at most the chunk of every method"), metavar="K",
                     help="execute only the first K actions of each decoded chunk, then decode again (receding "
                          "horizon; default: the whole chunk, as the seed)")
+    ap.add_argument("--latency", default="none", metavar="MODEL",
+                    help="how long a call takes in simulated time: none (the world waits, no clock: default) | "
+                         "measured (its wall time) | profile:NAME (from its forward calls at a named model and "
+                         "device's costs: bench/execution/latency_profiles.json)")
+    ap.add_argument("--latency-scale", type=number_in(0), metavar="S",
+                    help="multiply every call's latency by S (default 1; 0: zero latency)")
+    ap.add_argument("--control-hz", type=number_in(0, lo_open=True), metavar="F",
+                    help="control rate, env steps per second (default: the suite's own: metaworld 80, libero_long 20)")
+    ap.add_argument("--execution", choices=EXECUTIONS, default="sync",
+                    help="sync: the world waits for each call (default) | async: it executes the previous chunk, "
+                         "then holds, while the next is computed (needs --latency)")
+    ap.add_argument("--align", choices=ALIGNS,
+                    help="--execution async: a new chunk starts at its first action (start, default) or with its "
+                         "first d stale actions dropped (time)")
     ap.add_argument("--trace", action="store_true", help="write one Rerun .rrd per episode")
     ap.add_argument("--check-ar", action="store_true", help="also decode with AR on every prefix (agreement, L1)")
     ap.add_argument("--resume", action="store_true", help="complete an interrupted run in --out")
@@ -146,13 +168,14 @@ def main(argv=None) -> int:
         return 0
     # everything checkable is checked before the run folder exists (bench.validate); a refusal is one line, exit 2
     suite, tasks = check_args(a)
+    clock = check_clock_args(a, suite)
     with refusing():
         methods = resolve_methods(a)
     with refusing():
         check_model_options(a, methods)
     out = Path(a.out or f"runs/{a.suite}/{time.strftime('%Y%m%d-%H%M%S')}_{a.preset or ('methods' if a.methods else a.decoder or 'ar')}")
     check_executor(a)
-    check_run_folder(a, out, [m.label for m in methods])
+    check_run_folder(a, out, [m.label for m in methods], clock)
     checkpoints = check_models(suite, methods, a.execute)
     hashes = checkpoint_hashes(checkpoints)            # each folder once, however many methods share it
     if a.resume:
@@ -163,7 +186,7 @@ def main(argv=None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         lock = hold_run_folder(out)        # a second run into this folder is refused here, before it writes anything
         try:
-            return _run(a, argv, out, suite, tasks, methods, checkpoints, hashes, workers)
+            return _run(a, argv, out, suite, tasks, methods, checkpoints, hashes, workers, clock)
         except OSError as e:
             if not is_disk_full(e):
                 raise
@@ -174,7 +197,8 @@ def main(argv=None) -> int:
         disconnect()
 
 
-def _run(a, argv, out: Path, suite, tasks, methods, checkpoints: dict, hashes: dict, workers: int) -> int:
+def _run(a, argv, out: Path, suite, tasks, methods, checkpoints: dict, hashes: dict, workers: int,
+         clock: dict | None = None) -> int:
     """The run itself, in a folder this process holds: the journal, meta.json, the episodes, Parquet, summary. A
     fault during the run (workers that keep dying, a checkpoint changed under it, a full disk) stops it with one
     line and exit status 1; what was journalled is kept and `--resume` completes it."""
@@ -183,6 +207,7 @@ def _run(a, argv, out: Path, suite, tasks, methods, checkpoints: dict, hashes: d
               "workers": workers, "threads_per_worker": a.threads, "execute": a.execute, "device": a.device,
               "dtype": a.dtype, "action_space": a.action_space, "warmup_calls": WARMUP_CALLS,
               "batch_envs": a.batch_envs, "executor": a.executor, "address": a.address,
+              "clock": clock,          # the latency model and execution mode (bench.execution.latency); None: none
               "argv": sys.argv[1:] if argv is None else argv}
     meta_path = out / "meta.json"
     journal = Journal(out)

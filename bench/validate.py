@@ -12,6 +12,7 @@ import socket
 from pathlib import Path
 
 from bench.execution.executors import RAY_INSTALL, ray_available
+from bench.execution.latency import check_clock
 from bench.execution.policy import check_execute
 from bench.execution.worker import named_models, second_key
 from common.cli import Refused, output_path, refusal, refusing
@@ -53,7 +54,13 @@ def check_args(a):
     return suite, tasks
 
 
-def check_run_folder(a, out: Path, labels: list[str]) -> None:
+def check_clock_args(a, suite) -> dict | None:
+    """--latency, --latency-scale, --control-hz, --execution, --align -> the run's clock config (None: no clock)."""
+    with refusing():
+        return check_clock(a.latency, a.latency_scale, a.execution, a.align, a.control_hz, suite)
+
+
+def check_run_folder(a, out: Path, labels: list[str], clock: dict | None = None) -> None:
     """--out must be a folder; a run already there needs --resume, and --resume needs the same run."""
     output_path("--out", out)
     # a run is its journal, or on a clone (journals are ignored by git) its Parquet file alone
@@ -80,6 +87,19 @@ def check_run_folder(a, out: Path, labels: list[str]) -> None:
     if setting != asked:
         raise Refused(f"--resume with another --device, --dtype, --action-space or --batch-envs than the run in {out} "
                       f"(was {setting})", "the same as that run, or another --out")
+    # episodes under two clocks would not compare either (a profile's numbers count, not only its name)
+    if old.get("clock") != clock:
+        was_clock = old.get("clock") or {}
+        raise Refused(f"--resume with another latency model or execution than the run in {out} (was "
+                      f"{_clock_flags(was_clock)})", f"{_clock_flags(was_clock)}, or another --out")
+
+
+def _clock_flags(clock: dict) -> str:
+    if not clock:
+        return "--latency none"
+    align = f" --align {clock['align']}" if clock["execution"] == "async" else ""
+    return (f"--latency {clock['latency']} --latency-scale {clock['scale']:g} --control-hz {clock['control_hz']:g} "
+            f"--execution {clock['execution']}{align}")
 
 
 def check_executor(a) -> None:

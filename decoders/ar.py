@@ -21,4 +21,5 @@ def decode_ar(model, prefilled, n: int, **_) -> DecodeResult:
     return DecodeResult(torch.cat(out, 1), torch.full((B,), n - 1, dtype=torch.long))
 
 
-AR = register(Decoder("ar", decode_ar, help="greedy AR with the KV cache (the reference output)"))
+AR = register(Decoder("ar", decode_ar, family="autoregressive",
+                      help="greedy AR with the KV cache (the reference output)"))

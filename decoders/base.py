@@ -53,9 +53,27 @@ class Decoder:
     iterative: bool = False                    # True when it records a Jacobi trajectory
     carries: bool = False                      # True when it keeps state across an episode's calls: the policy
                                                # passes carry= (one dict per batch row, emptied at each reset)
+    family: str = ""                           # the family the tables and the frontier plot group it in (FAMILIES)
+    fused: bool = False                        # True when its first pass rides on the prefill (one call), so that
+                                               # forward_passes counts every forward call of the chunk; otherwise
+                                               # the chunk costs forward_passes + 1 (the prefill)
+    attention: str = "causal"                  # the models it decodes: causal (AR's family) or chunk (discrete
+                                               # diffusion, models/attention.py); the other kind is refused
+
+    def check_model(self, model) -> None:
+        """Refuse a model of the other attention kind: AR's rule on a diffusion model (or the reverse) would run and
+        return tokens that mean nothing."""
+        kind = getattr(model, "attention", "causal")
+        if kind != self.attention:
+            valid = sorted(n for n, d in REGISTRY.items() if d.attention == kind)
+            raise ValueError(f"decoder {self.name!r} decodes {self.attention}-attention models and this one is a "
+                             f"{kind}-attention ({'discrete-diffusion' if kind == 'chunk' else 'autoregressive'}) "
+                             f"model; valid decoders for it: {', '.join(valid)}")
 
     def resolve(self, model=None, **given) -> dict:
         """Validated options with defaults filled in; raises ValueError naming the problem and what is valid."""
+        if model is not None:
+            self.check_model(model)
         unknown = sorted(set(given) - set(self.options))
         if unknown:
             raise ValueError(f"decoder {self.name!r} has no option(s) {unknown}; valid: "
@@ -121,12 +139,18 @@ def _default_prefill(model, prefix, **_):
     return model.prefill(prefix)
 
 
+# the decoder families, in the order the frontier plot's legend lists them
+FAMILIES = ("autoregressive", "visual pruning", "token reuse", "Jacobi", "consistency early exit", "speculative",
+            "discrete diffusion")
+
 REGISTRY: dict[str, Decoder] = {}
 
 
 def register(dec: Decoder) -> Decoder:
     if dec.name in REGISTRY:
         raise ValueError(f"decoder {dec.name!r} registered twice")
+    if dec.family not in FAMILIES:
+        raise ValueError(f"decoder {dec.name!r}: family {dec.family!r}; valid: {', '.join(FAMILIES)}")
     REGISTRY[dec.name] = dec
     return dec
 

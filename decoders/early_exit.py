@@ -14,4 +14,4 @@ EARLY_EXIT = register(Decoder(
     "early_exit", decode_early_exit,
     {"sigma": Option(int, 16, lambda v, m: v >= 1, "a positive integer (the seed sweeps 4, 8, 12, 16; ours bind at "
                      "1, 2, 3)", "exit point: the most forward passes after prefill"), **INIT_OPTIONS},
-    iterative=True, help="Jacobi capped at sigma passes (CEED-VLA early exit)"))
+    iterative=True, family="consistency early exit", help="Jacobi capped at sigma passes (CEED-VLA early exit)"))

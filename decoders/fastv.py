@@ -39,4 +39,4 @@ FASTV = register(Decoder(
                          "layer after which visual tokens are pruned"),
              "ratio": Option(float, 0.5, lambda v, m: 0.0 <= v < 1.0, "a float in [0, 1)",
                              "share of visual tokens pruned")},
-    help="AR on a FastV-pruned prefix (pruned once, at prefill)"))
+    family="visual pruning", help="AR on a FastV-pruned prefix (pruned once, at prefill)"))

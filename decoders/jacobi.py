@@ -122,4 +122,4 @@ INIT_OPTIONS = {
 }
 
 JACOBI = register(Decoder("jacobi", decode_jacobi, dict(INIT_OPTIONS), iterative=True,
-                          help="Jacobi fixed-point decoding to convergence (PD-VLA); equals AR"))
+                          family="Jacobi", help="Jacobi fixed-point decoding to convergence (PD-VLA); equals AR"))

@@ -34,5 +34,6 @@ def decode_jacobi_commit(model, prefilled, n: int, init: str = "random", seed: i
 
 
 JACOBI_COMMIT = register(Decoder("jacobi_commit", decode_jacobi_commit, dict(INIT_OPTIONS), iterative=True,
+                                 family="Jacobi",
                                  help="Jacobi keeping the KV of its converged prefix (CLLM's prefix commit); "
                                       "equals jacobi and AR"))

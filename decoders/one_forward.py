@@ -45,5 +45,5 @@ ONE_FORWARD = register(Decoder(
     "one_forward", decode_one_forward,
     {"sigma": Option(int, 1, lambda v, m: v >= 1, "a positive integer (1: the fused pass only)",
                      "the most block passes, the fused one included"), **INIT_OPTIONS},
-    prefill=prefill_one_forward, iterative=True,
-    help="prefix + guessed chunk in one forward, then up to sigma - 1 Jacobi passes"))
+    prefill=prefill_one_forward, fused=True, iterative=True,
+    family="consistency early exit", help="prefix + guessed chunk in one forward, then up to sigma - 1 Jacobi passes"))

@@ -21,4 +21,5 @@ RELAXED = register(Decoder(
     "relaxed", decode_relaxed,
     {"tau": Option(int, 1, lambda v, m: v >= 0, "an integer >= 0 (bins; 0 = Jacobi)",
                    "stop when no token moved more than tau bins in the last pass"), **INIT_OPTIONS},
-    iterative=True, help="Jacobi stopped when no token moves more than tau bins between passes (relaxed convergence)"))
+    iterative=True, family="Jacobi",
+    help="Jacobi stopped when no token moves more than tau bins between passes (relaxed convergence)"))

@@ -250,6 +250,7 @@ SPECULATIVE = register(Decoder(
      **INIT_OPTIONS, "init": Option(str, "prev", INIT_OPTIONS["init"].check, INIT_OPTIONS["init"].valid,
                                     "the guess the draft starts from (draft=prev: the proposal itself): random, "
                                     "zeros, or the previous chunk's last step repeated")},
-    prefill=prefill_speculative, iterative=True, carries=True,
+    prefill=prefill_speculative, fused=True, iterative=True, carries=True,
+    family="speculative",
     help="a draft proposes the chunk, the target verifies it in one forward fused with its prefill and goes on from "
          "the first rejection (Spec-VLA); r = 0 equals AR"))

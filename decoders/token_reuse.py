@@ -86,4 +86,5 @@ TOKEN_REUSE = register(Decoder(
                                  "a patch at most this far from its reference reuses its keys and values"),
              "exact": Option(bool, False, None, "true or false",
                              "reuse only the unchanged tokens before the first recomputed one (AR's chunk exactly)")},
+    family="token reuse",
     help="AR on a prefix whose unchanged camera tokens reuse the previous call's keys and values (VLA-Cache's idea)"))

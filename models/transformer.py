@@ -26,6 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from models.attention import chunk_mask
 from models.perception import ObjectPerception
 
 
@@ -64,6 +65,10 @@ class ModelConfig:
     # view and wrist frames instead of obs["objects"], so a policy that reads objects runs on pixels alone
     perceive: dict | None = None
     suite: str = ""
+    # causal: every position sees those before it (AR, Jacobi, speculative). chunk: a discrete-diffusion policy's
+    # attention (models/attention.py): causal over the prefix, bidirectional inside the action chunk (or block-causal
+    # over blocks of it), with a mask token (id vocab_size) for the slots still to decode; slot i predicts token i
+    attention: str = "causal"
 
     @property
     def tokens_per_chunk(self) -> int:
@@ -116,6 +121,11 @@ class ModelConfig:
     def max_len(self) -> int:
         return self.prefix_len + self.tokens_per_chunk
 
+    @property
+    def mask_id(self) -> int | None:
+        """The mask token of a chunk-attention (discrete-diffusion) model: one more input id than the action bins."""
+        return self.vocab_size if self.attention == "chunk" else None
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -164,10 +174,11 @@ class Block(nn.Module):
         self.dropout = cfg.dropout
 
     def forward(self, x, cache: KVCache | None, layer: int, start: int, want_last_attn: bool = False,
-                rows: tuple[torch.Tensor, torch.Tensor] | None = None):
+                rows: tuple[torch.Tensor, torch.Tensor] | None = None, attn_mask: torch.Tensor | None = None):
         """`rows` = (positions (T,), mask (T, S)): x holds those scattered prefix positions (token reuse,
         TokenModel.prefill_reuse); their keys and values are written in place and the mask lets each attend to every
-        cached row up to its own position."""
+        cached row up to its own position. `attn_mask` ((T, S) or (B, 1, T, S) bool, S = the rows attended: cached +
+        own) replaces the causal rule: a chunk-attention model's (models/attention.py)."""
         # F.* on the modules' own parameters rather than module calls: the same kernels (bit-identical), without
         # nn.Module.__call__'s bookkeeping, which is a visible share of a 1-token step of a model this small
         B, T, D = x.shape
@@ -187,7 +198,9 @@ class Block(nn.Module):
             cache.k[layer][:, :, p0:p0 + T] = k
             cache.v[layer][:, :, p0:p0 + T] = v
             keys, vals = cache.k[layer][:, :, :p0 + T], cache.v[layer][:, :, :p0 + T]
-        if rows is not None:
+        if attn_mask is not None:
+            mask, causal = attn_mask, False
+        elif rows is not None:
             causal = False
         elif T == 1:
             mask, causal = None, False
@@ -210,6 +223,7 @@ class Block(nn.Module):
 
 
 IMAGE_ENCODERS = ("linear", "conv")
+ATTENTIONS = ("causal", "chunk")
 
 
 class ConvStem(nn.Module):
@@ -245,7 +259,10 @@ class TokenModel(nn.Module):
         self.cfg = cfg
         d = cfg.d_model
         self.instr_emb = nn.Embedding(cfg.instr_vocab, d)
-        self.action_emb = nn.Embedding(cfg.vocab_size, d)
+        if cfg.attention not in ATTENTIONS:
+            raise ValueError(f"unknown attention {cfg.attention!r}; valid: {', '.join(ATTENTIONS)}")
+        # a chunk-attention model's inputs include its mask token, id vocab_size (its head still predicts bins only)
+        self.action_emb = nn.Embedding(cfg.vocab_size + (cfg.attention == "chunk"), d)
         self.pos_emb = nn.Embedding(cfg.max_len, d)
         if cfg.state_dim:
             if cfg.state_encoder not in ("chunk", "mlp"):
@@ -349,10 +366,30 @@ class TokenModel(nn.Module):
         return logits[:, -1], cache
 
     @torch.no_grad()
-    def prefill_block(self, prefix: dict, tokens: torch.Tensor) -> tuple[torch.Tensor, KVCache]:
+    def prefill_block(self, prefix: dict, tokens: torch.Tensor, block: int | None = None
+                      ) -> tuple[torch.Tensor, KVCache]:
         """The prefix and action tokens (B, T) at positions P..P+T-1 in one forward call -> (logits (B, T+1, V) at
-        positions P-1..P+T-1, the cache of length P+T with prefix_len P): prefill + forward(tokens, cache, P) fused."""
-        return self._encode(prefix, tokens, None)
+        positions P-1..P+T-1, the cache of length P+T with prefix_len P): prefill + forward(tokens, cache, P) fused.
+        `block`: a chunk-attention model's block width among the action tokens (default: all of them, one block)."""
+        return self._encode(prefix, tokens, None, block)
+
+    # -- chunk attention (discrete diffusion) ---------------------------------------------------------------------
+    @property
+    def attention(self) -> str:
+        return self.cfg.attention
+
+    @property
+    def mask_id(self) -> int | None:
+        return self.cfg.mask_id
+
+    def _action_mask(self, first: int, T: int, prefix_len: int, block: int | None):
+        """The attention mask of T rows from physical row `first` of a chunk-attention model; None for a causal one
+        (its own rule applies)."""
+        if self.cfg.attention != "chunk":
+            if block is not None:
+                raise ValueError("block widths are for chunk-attention (discrete-diffusion) models; this one is causal")
+            return None
+        return chunk_mask(first, T, prefix_len, block or self.cfg.tokens_per_chunk, self.pos_emb.weight.device)
 
     @property
     def cameras(self) -> dict[str, slice]:
@@ -410,7 +447,7 @@ class TokenModel(nn.Module):
         return InstructionKV([k[:, :, :L].clone() for k in cache.k], [v[:, :, :L].clone() for v in cache.v],
                              instr.clone())
 
-    def _encode(self, prefix: dict, tokens: torch.Tensor | None, prune: Prune | None):
+    def _encode(self, prefix: dict, tokens: torch.Tensor | None, prune: Prune | None, block: int | None = None):
         """The prefix (after the cached instruction, if given) and optionally action tokens through the layers."""
         ikv = prefix.get("instruction_kv")
         x = self.embed_prefix(prefix, instruction=ikv is None)
@@ -436,6 +473,8 @@ class TokenModel(nn.Module):
         if prune is not None and T:
             raise ValueError("prune is a prefill option; it cannot be combined with an action block")
         last_attn = None
+        # a chunk-attention model's action rows see each other (the prefix rows stay causal)
+        mask = self._action_mask(L0, S - L0 + T, S, block) if T else None
         for i, blk in enumerate(self.blocks):
             if i == k_layer:
                 keep = select(last_attn)                        # (B, S') sorted original positions
@@ -445,21 +484,28 @@ class TokenModel(nn.Module):
                 for j in range(i, self.n_layers):
                     cache.offset[j] = S - keep.shape[1]
             want = i == k_layer - 1
-            x, last_attn = blk(x, cache, i, L0 + cache.offset[i], want_last_attn=want)  # physical row L0
+            x, last_attn = blk(x, cache, i, L0 + cache.offset[i], want_last_attn=want,  # physical row L0
+                               attn_mask=mask)
         cache.length, cache.prefix_len = S + T, S
         return self.head(self.ln_f(x[:, -(T + 1):])), cache
 
     @torch.no_grad()
-    def forward(self, tokens: torch.Tensor, state: KVCache, start: int) -> torch.Tensor:
-        """Run action tokens (B, T) at positions start..start+T-1 on the cache (rolled back to `start`) -> (B, T, V)."""
+    def forward(self, tokens: torch.Tensor, state: KVCache, start: int, block: int | None = None) -> torch.Tensor:
+        """Run action tokens (B, T) at positions start..start+T-1 on the cache (rolled back to `start`) -> (B, T, V).
+        A chunk-attention model's tokens see the whole cache and each other (`block`: block-causal among them, in
+        blocks of that many tokens counted from the first action position)."""
         T = tokens.shape[1]
         if start > state.length or start < state.prefix_len:
             raise ValueError(f"start {start} must lie in [prefix_len={state.prefix_len}, cache length={state.length}]")
         if start + T > self.cfg.max_len:
             raise ValueError(f"positions up to {start + T} exceed the model's max_len {self.cfg.max_len}")
         x = self.action_emb(tokens) + self.pos_emb.weight[start:start + T]
+        masks = {}
         for i, blk in enumerate(self.blocks):
-            x, _ = blk(x, state, i, start)
+            off = state.offset[i]              # FastV: physical rows = logical - offset (prefix rows dropped)
+            if off not in masks:
+                masks[off] = self._action_mask(start - off, T, state.prefix_len - off, block) if T > 1 else None
+            x, _ = blk(x, state, i, start, attn_mask=masks[off])
         state.length = start + T
         return self.head(self.ln_f(x))
 
@@ -568,6 +614,20 @@ class TokenModel(nn.Module):
             x, _ = blk(x, None, i, 0)
         logits = self.head(self.ln_f(x[:, P - 1:]))
         return (logits, x[:, self.cfg.perception]) if hidden else logits
+
+    def forward_masked(self, prefix: dict, inputs: torch.Tensor, block: int | torch.Tensor | None = None):
+        """A chunk-attention model's training pass: the prefix and the action slots' inputs (B, n) (a bin, or mask_id
+        where the token is hidden) in one pass -> logits (B, n, V), slot i's prediction of token i. `block`: the
+        block width in tokens, one for all or a (B,) tensor (default: the whole chunk, one block)."""
+        if self.cfg.attention != "chunk":
+            raise ValueError("forward_masked is the training pass of a chunk-attention model; this one is causal")
+        P, n = self.cfg.prefix_len, inputs.shape[1]
+        x = torch.cat([self.embed_prefix(prefix), self.action_emb(inputs) + self.pos_emb.weight[P:P + n]], 1)
+        w = torch.full((x.shape[0],), n, dtype=torch.long) if block is None else block
+        mask = chunk_mask(0, P + n, P, w if isinstance(w, torch.Tensor) else torch.tensor([w]), x.device)
+        for i, blk in enumerate(self.blocks):
+            x, _ = blk(x, None, i, 0, attn_mask=mask)
+        return self.head(self.ln_f(x[:, P:]))
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -57,6 +57,14 @@ class Suite:
     has_image: bool = False                     # envs render a camera; make_env(use_image=False) skips it
     n_init_states: int | None = None            # fixed initial states (LIBERO-style); None = any seed
     aliases: dict[str, str] = field(default_factory=dict)   # other names users type (Meta-World's env ids) -> task
+    # The simulator's control rate: env steps per simulated second (what a latency in seconds is worth in steps when
+    # the world does not wait for the policy; bench.execution.latency). None: the suite does not say.
+    control_hz: float | None = None
+    # What the arm does on a step with no action to execute (a chunk not back yet): zero motion on every dimension
+    # except `hold_dims` (grippers), which keep their last command, so a held object is not dropped; before the first
+    # action they take `rest` (the gripper as reset leaves it).
+    hold_dims: tuple[int, ...] = ()
+    rest: tuple[float, ...] = ()               # the held dims' values before any action (one per hold_dims entry)
 
     def task(self, name: str) -> Task:
         """The task by its name or an alias (rows and seeds always use the task's own name, `Task.name`)."""
@@ -65,6 +73,13 @@ class Suite:
             also = f" (or their aliases, e.g. {next(iter(self.aliases))})" if self.aliases else ""
             raise KeyError(f"unknown task {name!r} in suite {self.name!r}; valid: {', '.join(self.tasks)}{also}")
         return self.tasks[name]
+
+    def hold_action(self, last: np.ndarray | None) -> np.ndarray:
+        """The action that holds the arm still: zeros (delta control: no motion), the held dims as last commanded."""
+        a = np.zeros(self.action_dim, dtype=np.float32)
+        for i, dim in enumerate(self.hold_dims):
+            a[dim] = self.rest[i] if last is None else np.asarray(last, dtype=np.float32).reshape(-1)[dim]
+        return a
 
     def seed(self, task: str, split: str, episode: int) -> int:
         task = self.task(task).name

@@ -19,6 +19,10 @@ import numpy as np
 from suites.base import Suite, Task
 
 MAX_STEPS = 500   # Meta-World's own max_path_length; its env raises if stepped past it
+# One env step = frame_skip 5 x MuJoCo timestep 2.5 ms = 12.5 ms of simulated time (the Sawyer envs' own values;
+# tests/bench/test_latency.py checks them against the env's dt)
+CONTROL_HZ = 80.0
+GRIPPER_DIM, GRIPPER_OPEN = 3, -1.0     # action (dx, dy, dz, gripper effort): -1 opens, as at reset
 
 # name (env id without "-v3") -> instruction. Wording describes what the success check measures.
 INSTRUCTIONS = {
@@ -144,4 +148,5 @@ def make_suite() -> Suite:
         for name, instr in INSTRUCTIONS.items()
     }
     return Suite(name="metaworld", action_dim=4, tasks=tasks, binary_action_dims=(), has_image=False,
-                 aliases={_env_id(t): t for t in tasks})       # Meta-World's own names (push-v3) too
+                 aliases={_env_id(t): t for t in tasks},       # Meta-World's own names (push-v3) too
+                 control_hz=CONTROL_HZ, hold_dims=(GRIPPER_DIM,), rest=(GRIPPER_OPEN,))

@@ -55,10 +55,35 @@ def tiny_ckpt(tmp_path_factory):
                            InstructionTokenizer(max_len=12))
 
 
-def tiny_model() -> TokenModel:
-    """The tiny config with seeded random weights (std 0.3, so that argmaxes are not all ties)."""
+# training.train at a size that trains in a second: the training tests' common options
+TINY_TRAIN = ["--d-model", "32", "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "6", "--eval-every", "3",
+              "--threads", "1"]
+
+
+@pytest.fixture(scope="session")
+def train_demo_files(tmp_path_factory):
+    """Two Meta-World demonstrations each of reach and push, in two files (collections run in parallel on disjoint
+    task sets), as a comma-separated --data value."""
+    from suites.collect import collect  # the simulator: only for the tests that train
+    d = tmp_path_factory.mktemp("demos")
+    collect("metaworld", ["reach"], 2, d / "a.hdf5", progress=False)
+    collect("metaworld", ["push"], 2, d / "b.hdf5", progress=False)
+    return f"{d / 'a.hdf5'},{d / 'b.hdf5'}"
+
+
+@pytest.fixture(scope="session")
+def tiny_chunk_ckpt(tmp_path_factory):
+    """The tiny checkpoint as a chunk-attention (discrete-diffusion) model, for the diffusion decoders' runs."""
+    tok = ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0))
+    return save_checkpoint(tmp_path_factory.mktemp("ck") / "tiny_chunk", tiny_model(attention="chunk").eval(), tok,
+                           InstructionTokenizer(max_len=12))
+
+
+def tiny_model(**changes) -> TokenModel:
+    """The tiny config with seeded random weights (std 0.3, so that argmaxes are not all ties); `changes` to its
+    config (attention="chunk": the discrete-diffusion kind)."""
     torch.manual_seed(0)
-    model = TokenModel(tiny_config())
+    model = TokenModel(ModelConfig(**{**tiny_config().to_dict(), **changes}))
     with torch.no_grad():
         for p in model.parameters():
             if p.dim() > 1:

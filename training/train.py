@@ -35,6 +35,7 @@ from suites import get_suite
 from training.aux_objects import ObjectProbe
 from training.checks import check_train, resume_state
 from training.data import load_samples, object_stats, random_shift, render_record, split_demos
+from training.masked import all_masked_logits, masked_loss
 
 # Per-suite defaults: what the policy perceives and the model size (small enough to train on 2 CPU cores).
 SUITE_DEFAULTS = {
@@ -60,12 +61,14 @@ SUITE_CONFIGS = {
 }
 
 
-ARCHS = ("ours", "llama", "qwen2", "gpt2")   # ours: models/transformer.py; the others: models/hf.py
+ARCHS = ("ours", "llama", "qwen2", "gpt2")
+OBJECTIVES = ("ar", "mask")   # ours: models/transformer.py; the others: models/hf.py
 HF_OBS = ("state", "proprio")               # the perception the HF wrapper's projector takes
 
 
 def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
-               state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear", patch: int = 8):
+               state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear", patch: int = 8,
+               attention: str = "causal"):
     a = samples["actions"]
     if arch != "ours":
         return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
@@ -79,7 +82,7 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0,
                       wrist_size=samples["wrist_image"].shape[1] if "wrist_image" in obs_keys else 0,
-                      image_encoder=image_encoder, patch=patch)
+                      image_encoder=image_encoder, patch=patch, attention=attention)
     return _normalised(TokenModel(cfg), samples, obs_keys)
 
 
@@ -117,19 +120,26 @@ def _normalised(model, samples, obs_keys):
 
 
 @torch.no_grad()
-def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512) -> dict:
+def evaluate(model, data: dict, tokens: torch.Tensor, idx: np.ndarray, batch: int = 512, logits_of=None) -> dict:
+    """Validation loss and token accuracy; `logits_of(model, prefix, tokens)`: how the objective predicts them (default
+    teacher-forced AR, forward_train)."""
     model.eval()
     loss = acc = 0.0
     dev = next(model.parameters()).device
     for s in range(0, len(idx), batch):
         b = idx[s:s + batch]
         t = tokens[b].to(dev)
-        logits = model.forward_train(to_prefix({k: data[k][b] for k in data if k not in ("task", "demo")}, dev), t)
+        logits = (logits_of or _teacher_forced)(model, to_prefix({k: data[k][b] for k in data
+                                                                  if k not in ("task", "demo")}, dev), t)
         loss += F.cross_entropy(logits.float().flatten(0, 1), t.flatten(), reduction="sum").item()
         acc += (logits.argmax(-1) == t).float().sum().item()
     model.train()
     n = len(idx) * tokens.shape[1]
     return {"loss": loss / n, "token_acc": acc / n}
+
+
+def _teacher_forced(model, prefix: dict, tokens: torch.Tensor) -> torch.Tensor:
+    return model.forward_train(prefix, tokens)
 
 
 def parse(argv) -> argparse.Namespace:
@@ -177,6 +187,10 @@ def parse(argv) -> argparse.Namespace:
                     help="every N steps write the checkpoint so far (record marks it partial) and the training state")
     ap.add_argument("--resume", action="store_true", help="continue from the training state of an interrupted run")
     ap.add_argument("--state", help="training-state file (default runs/train/<suite>_<out folder name>.pt)")
+    ap.add_argument("--objective", choices=OBJECTIVES, default="ar",
+                    help="ar: next-token cross-entropy (the AR teacher); mask: the masked-chunk objective of a "
+                         "discrete-diffusion policy (training/masked.py), causal over the prefix and bidirectional "
+                         "in the chunk, for mask_predict / parallel / block_diffusion")
     ap.add_argument("--arch", default="ours", help=f"the network: {' | '.join(ARCHS)} (ours: models/transformer.py; "
                                                    "the others a `transformers` LM of that family, models/hf.py)")
     add_device_args(ap, "training")
@@ -223,6 +237,15 @@ def training_config(a) -> tuple[dict, str]:
         d["keep"] = a.keep
     if a.prev_action_dropout is not None:              # its range is checked when parsed
         d["prev_action_dropout"] = a.prev_action_dropout
+    if a.objective != "ar":
+        if a.arch != "ours":
+            raise Refused(f"--objective {a.objective} trains our transformer's chunk attention, not --arch {a.arch}",
+                          "--arch ours")
+        bad = [f for f in ("aux_objects", "keep", "perceive") if d.get(f)]
+        if bad:
+            raise Refused(f"--objective {a.objective} cannot be combined with "
+                          + ", ".join("--" + f.replace("_", "-") for f in bad), "those options with --objective ar")
+        d["objective"] = a.objective    # in the hyper record: a resume with another objective is refused
     if a.arch != "ours":
         d["arch"] = a.arch          # in the hyper record: a resume with another --arch is refused
     if a.dtype != "float32":
@@ -334,7 +357,8 @@ def build(a, s: Settings, data: TrainData) -> Run:
                                      for k in samples},
                            d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
-                           arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8))
+                           arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8),
+                           attention="chunk" if d.get("objective") == "mask" else "causal")
         if s.stage is not None:
             model = with_perception(model, s.stage, data.instr_tok)
     action_tok, init_record = data.action_tok, None
@@ -386,7 +410,12 @@ def draw_batch(d: dict, data: TrainData, g: torch.Generator) -> tuple[dict, np.n
 
 
 def step_losses(s: Settings, run: Run, pre: dict, tb: torch.Tensor) -> tuple[torch.Tensor, dict]:
-    """-> (the loss to step: AR cross-entropy + the --aux-objects and --keep terms, {name: each term})."""
+    """-> (the loss to step: AR cross-entropy + the --aux-objects and --keep terms, or the masked-chunk loss;
+    {name: each term})."""
+    if s.config.get("objective") == "mask":
+        with torch.autocast(s.device.type, dtype=s.amp_dtype, enabled=s.amp_dtype != torch.float32):
+            loss = masked_loss(run.model, pre, tb, run.gen)
+        return loss, {"train_loss": loss}
     with torch.autocast(s.device.type, dtype=s.amp_dtype, enabled=s.amp_dtype != torch.float32):
         if run.probe is not None:
             logits, perception = run.model.forward_train(pre, tb, hidden=True)
@@ -427,7 +456,9 @@ def train_steps(a, s: Settings, data: TrainData, run: Run) -> None:
         optimise(run, loss)
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if (step + 1) % a.eval_every == 0 or step + 1 == steps:
-            ev = evaluate(run.model, data.samples, run.tokens, data.val_idx) if len(data.val_idx) else {}
+            ev = evaluate(run.model, data.samples, run.tokens, data.val_idx,
+                          logits_of=all_masked_logits if s.config.get("objective") == "mask" else None) \
+                if len(data.val_idx) else {}
             run.history.append({"step": step + 1, **{k: v.item() for k, v in terms.items()},
                                 **{f"val_{k}": v for k, v in ev.items()}, "wall_s": round(time.time() - run.t0, 1)})
             tqdm.write(json.dumps(run.history[-1]))
@@ -441,8 +472,11 @@ def train_steps(a, s: Settings, data: TrainData, run: Run) -> None:
 def record(a, s: Settings, data: TrainData, run: Run, partial: bool) -> dict:
     """The training record the checkpoint keeps (config.json's "record")."""
     keep, history = s.config.get("keep"), run.history
-    return {"kind": "teacher", "config": a.config or "default", "objective": "AR cross-entropy (behaviour cloning)"
-            + (f" + {keep:g} x KL(--init || policy)" if keep else ""),
+    objective = ("masked-chunk cross-entropy (discrete diffusion, training/masked.py; validation: every slot masked)"
+                 if s.config.get("objective") == "mask" else "AR cross-entropy (behaviour cloning)"
+                 + (f" + {keep:g} x KL(--init || policy)" if keep else ""))
+    return {"kind": "diffusion" if s.config.get("objective") == "mask" else "teacher",
+            "config": a.config or "default", "objective": objective,
             "data": str(s.data_path),
             "n_demos": data.n_demos, "val_share": a.val_share, "val_demos": data.val_demos.tolist(), "seed": a.seed,
             "git_rev": git_revision(),
@@ -484,13 +518,21 @@ def warm_start(model, path, suite: str):
     diff = {k: (have[k], want[k]) for k in want if want[k] != have[k]}
     # the one change allowed: cameras added to a policy that had none (its image tokens join the prefix)
     adds_cameras = bool(diff) and set(diff) <= set(CAMERA_FIELDS) and not (have["image_size"] or have["wrist_size"])
-    if diff and not adds_cameras:
+    # the other: an AR policy's weights as a discrete-diffusion policy's start (Discrete Diffusion VLA and LLaDA-VLA
+    # start from an AR VLM): every weight copied, the mask token's embedding new
+    to_chunk = set(diff) == {"attention"} and (have["attention"], want["attention"]) == ("causal", "chunk")
+    if diff and not (adds_cameras or to_chunk):
         raise Refused(f"--init {path}: its model config differs from this run's: "
                       + ", ".join(f"{k} {h!r} there vs {w!r} here" for k, (h, w) in diff.items()),
                       "a checkpoint of this run's model config (flags and data as it was trained), "
                       "or one without cameras when this run adds them")
     if adds_cameras:
         add_cameras(model, init)
+    elif to_chunk:
+        src = init.state_dict()
+        with torch.no_grad():
+            src["action_emb.weight"] = torch.cat([src["action_emb.weight"], model.action_emb.weight[-1:]])
+        model.load_state_dict(src)
     else:
         model.load_state_dict(init.state_dict())
     rec = cfg.get("record", {})
@@ -498,6 +540,7 @@ def warm_start(model, path, suite: str):
                   "steps": rec["history"][-1]["step"] if rec.get("history") else None,
                   "hyper": rec.get("hyper"), "partial": rec.get("partial"),
                   **({"cameras_added": model.cfg.n_image_tokens} if adds_cameras else {}),
+                  **({"attention": "causal -> chunk (mask token added)"} if to_chunk else {}),
                   **({"init_from": rec["init_from"]} if rec.get("init_from") else {})}   # the whole chain
 
 

@@ -13,6 +13,11 @@ matmul may round differently (results/batch/float32_difference.md counts how oft
 A failure inside a batched decoder call cannot be told apart per slot: every episode in that call fails with its
 error (an unbatched run would fail only the one whose prefix broke it). Policies other than token models (expert,
 random) have no batch to share: they are called one by one, in the same lockstep loop.
+
+Under an async clock (bench.execution.latency) each slot keeps its own control clock: a tick installs the chunks due
+in every slot, decodes for the slots whose call is due (together), and steps every slot once, holding where a chunk
+is still in flight. A slot's delays come from its own row of the call (a profile reads that row's iterations), so
+its episode is the one it would have alone.
 """
 from __future__ import annotations
 
@@ -30,7 +35,7 @@ def act_all(policies: list, observations: list[dict]) -> list:
 
 
 def run_lockstep(slots: list[tuple], task, episodes: list[int], seed_of, trace_of=None, warmup_calls: int = 0,
-                 max_steps: int | None = None):
+                 max_steps: int | None = None, clock=None):
     """slots: (environment, policy) pairs; episodes: their work, in order. Yields (episode, seed, episode row,
     decode rows) as each episode finishes; every episode runs exactly once, on whichever slot is free first."""
     pending = deque(episodes)
@@ -39,7 +44,8 @@ def run_lockstep(slots: list[tuple], task, episodes: list[int], seed_of, trace_o
         e = pending.popleft()
         env, policy = slots[i]
         seed = seed_of(e)
-        ep = Episode(env, policy, task, seed, trace_of(e, seed, policy) if trace_of else None, max_steps, index=e)
+        ep = Episode(env, policy, task, seed, trace_of(e, seed, policy) if trace_of else None, max_steps, index=e,
+                     clock=clock)
         ep.guard(ep.begin)
         return ep
 
@@ -53,6 +59,9 @@ def run_lockstep(slots: list[tuple], task, episodes: list[int], seed_of, trace_o
             if ep is not None and ep.done:                 # finished: hand it over, free the slot
                 yield (ep.index, ep.seed, *ep.finish())
                 live[i] = None
+        for ep in live:
+            if ep is not None:
+                ep.guard(ep.arrive)                        # chunks due at this tick (async; nothing otherwise)
         others = [ep for ep in live if ep is not None]
         # a free slot starts its next episode at the batch's next decode tick (at once when no other slot has queued
         # actions), at most chunk - 1 steps later: started mid-chunk it would decode out of phase, alone, all episode
@@ -72,7 +81,7 @@ def run_lockstep(slots: list[tuple], task, episodes: list[int], seed_of, trace_o
                 for ep, chunk in zip(need, chunks):
                     ep.guard(ep.take, chunk)
         for ep in live:
-            if ep is not None and ep.queue and not ep.done:
+            if ep is not None and ep.can_step:             # a queued action, or async the hold while a chunk is out
                 ep.guard(ep.step)
 
 

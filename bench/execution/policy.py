@@ -15,6 +15,7 @@ import torch
 
 from bench.execution.metrics import action_l1, agreement, decode_metrics
 from decoders import get_decoder
+from models.checkpoint import checkpoint_path, load_checkpoint
 from models.device import model_device, sync
 from models.prefix import IMAGE_KEYS, pad_features, tokens_to_actions
 
@@ -41,17 +42,24 @@ class TokenPolicy:
     decoded chunk (receding horizon: the next call sees the state after them); None returns the whole chunk.
     `instruction_cache`: when the model can (`encode_instruction`), the instruction's keys and values are computed
     once per episode, at reset, and every prefill runs only the observation tokens (exact: the instruction comes
-    first, so under causal attention its keys and values do not depend on the observation)."""
+    first, so under causal attention its keys and values do not depend on the observation).
+    `ar_model`: the model `check_ar` decodes with AR; default the policy's own, and for a discrete-diffusion policy
+    (chunk attention, which AR cannot decode) its suite's teacher, the AR policy it stands beside."""
 
     def __init__(self, model, action_tok, instr_tok, decoder: str, options: dict | None = None,
                  check_ar: bool = False, seed: int = 0, name: str | None = None, execute: int | None = None,
-                 instruction_cache: bool = True):
+                 instruction_cache: bool = True, ar_model=None):
         if execute is not None:
             check_execute(execute, model.cfg.chunk, name or decoder)
         self.model, self.action_tok, self.instr_tok = model, action_tok, instr_tok
         self.decoder = get_decoder(decoder)
         self.options = self.decoder.resolve(model, **(options or {}))
         self.check_ar, self.seed, self.execute = check_ar, seed, execute
+        if check_ar and ar_model is None:
+            ar_model = model if getattr(model, "attention", "causal") == "causal" else load_checkpoint(
+                checkpoint_path(model.cfg.suite, "teacher"), suite=model.cfg.suite, device=model_device(model),
+                dtype=next(model.parameters()).dtype)[0]
+        self.ar_model = ar_model
         self.name = name or decoder
         c = model.cfg
         # the frames the model reads (image tokens, perception stage): the runner builds its environments to render them
@@ -228,7 +236,9 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
     metrics = {k: v.tolist() for k, v in decode_metrics(res).items()}
     if p0.check_ar:
         with torch.inference_mode():
-            ar, _, _ = get_decoder("ar").run(p0.model, prefix)
+            # another model's AR reads the prefix without this model's cached instruction keys and values
+            ar, _, _ = get_decoder("ar").run(p0.ar_model, prefix if p0.ar_model is p0.model else
+                                             {k: v for k, v in prefix.items() if k != "instruction_kv"})
         ar_actions = p0._actions(ar.tokens)[0][:, :actions.shape[1]]
         agree, l1 = agreement(res.tokens, ar.tokens), action_l1(actions, ar_actions)
     for i, p in enumerate(policies):
@@ -245,6 +255,10 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
             p.last["reused_tokens"] = p._carry["reused"]
         if res.extra:                      # the decoder's own records (speculative: accepted tokens, draft time)
             p.last["extra"] = {k: _row_value(v, i) for k, v in res.extra.items()}
+        # every forward call of the chunk, counted alike for every family: the prefill unless the decoder's first
+        # pass rides on it (Decoder.fused), and a draft model's passes (speculative)
+        p.last["forward_calls"] = (p.last.get("iterations", 0) + (0 if p0.decoder.fused else 1)
+                                   + int(p.last.get("extra", {}).get("draft_passes", 0) or 0))
         p._calls += 1
         p._prev = np.asarray(actions[i, -1], dtype=np.float32).copy()
         p._prev_tokens = res.tokens[i:i + 1]

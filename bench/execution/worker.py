@@ -5,7 +5,8 @@ environments by task, policies by method), and `run_unit`, which runs one unit o
 A unit is (method index, task, episodes). With --batch-envs 1 it is one episode, rolled out alone; with B > 1 it is
 a share of one (method, task)'s episodes, stepped by B environments in lockstep (bench.execution.batched) whose prefixes are
 decoded as one batch. Either way an episode's seed is suite.seed(task, 'eval', episode), so outcomes do not depend
-on the executor, the worker or the batch.
+on the executor, the worker or the batch. The run's control clock (config "clock", bench.execution.latency), when it
+has one, is built once per worker and steps every episode the same way.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from pathlib import Path
 import torch
 
 from bench.execution.batched import run_lockstep
+from bench.execution.latency import make_clock
 from bench.execution.policy import ExpertPolicy, RandomPolicy, TokenPolicy
 from bench.execution.rollout import run_episode
 from common.files import folder_sha256
@@ -34,7 +36,9 @@ _W: dict = {}      # per-worker state: config, envs by (task, env kwargs), polic
 def init_worker(cfg: dict) -> None:
     torch.set_num_threads(cfg["threads_per_worker"])
     _W.clear()
-    _W.update(cfg=cfg, suite=get_suite(cfg["suite"]), envs={}, policies={}, slots={}, warm=set())
+    suite = get_suite(cfg["suite"])
+    _W.update(cfg=cfg, suite=suite, envs={}, policies={}, slots={}, warm=set(),
+              clock=make_clock(cfg.get("clock"), suite))
 
 
 def ensure_worker(cfg: dict) -> None:
@@ -164,13 +168,14 @@ def run_unit(unit: tuple[int, str, tuple[int, ...]]):
         env = _W["envs"][key]
         for e in episodes:
             seed = suite.seed(task_name, "eval", e)
-            ep, decs = run_episode(env, policy, task, seed, _trace(mi, task, e, seed, policy), warmup_calls=warm)
+            ep, decs = run_episode(env, policy, task, seed, _trace(mi, task, e, seed, policy), warmup_calls=warm,
+                                   clock=_W["clock"])
             _W["warm"].add(mi)
             warm = 0
             yield _rows(mi, task_name, e, seed, ep, decs, 1)
         return
     runs = run_lockstep(_slots(mi, task_name, b), task, list(episodes), lambda e: suite.seed(task_name, "eval", e),
-                        lambda e, seed, policy: _trace(mi, task, e, seed, policy), warm)
+                        lambda e, seed, policy: _trace(mi, task, e, seed, policy), warm, clock=_W["clock"])
     for e, seed, ep, decs in runs:
         _W["warm"].add(mi)
         yield _rows(mi, task_name, e, seed, ep, decs, b)
@@ -193,6 +198,7 @@ def _rows(mi, task_name, episode, seed, ep, decs, batch_envs):
     method = _W["cfg"]["methods"][mi]
     key = {"method": method.label, "task": task_name, "episode": episode}
     ep = {"suite": _W["suite"].name, **key, "seed": seed, "decoder": method.alias or method.decoder,
+          "family": get_decoder(method.decoder).family if method.policy == "token" else method.policy,
           "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts), **ep,
           "batch_envs": batch_envs, "decode_rows": len(decs), "worker_pid": os.getpid(),
           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

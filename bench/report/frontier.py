@@ -14,6 +14,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+# the order of decoders.base.FAMILIES (tests/bench/test_calls.py holds them equal): the report reads the families the
+# episode rows carry and imports no decoder
+FAMILY_ORDER = ("autoregressive", "visual pruning", "token reuse", "Jacobi", "consistency early exit", "speculative",
+                "discrete diffusion")
 EXIT_DECODERS = ("jacobi", "early_exit", "consistency", "ceed")    # the seed's exit-point family (none = Jacobi)
 SIGMA_DECODERS = EXIT_DECODERS + ("one_forward",)
 COINCIDE = 0.015        # points closer than this share of both axes' spans share one label
@@ -134,32 +138,42 @@ def spread_labels(ax, labelled) -> None:
 
 
 def frontier_plot(path: Path, t: pd.DataFrame) -> Path | None:
-    """Speed (x) against success with its 95% interval (y), one point per method; each model its own colour and
-    marker (the AR row's model, the teacher, drawn as circles), its one-pass ceiling a dashed vertical line."""
+    """Speed (x) against success with its 95% interval (y), one point per method: each decoder family its own
+    colour (the same family the same colour in every run's plot), each model its own marker (the AR row's model,
+    the teacher, drawn as circles), each model's one-pass ceiling a dotted vertical line."""
     import matplotlib.pyplot as plt  # pyplot (~0.4 s): only where a plot is drawn
+    from matplotlib.lines import Line2D  # (as above)
     col, title = speed_axis(t)
     tt = t[t[col].notna() & (t["tokens"] > 0)] if "tokens" in t else t[t[col].notna()]
     if tt.empty:
         return None
+    # the family each row's episodes carry (runs before the column: one family, "other")
+    tt = tt.assign(family=tt["family"].fillna("other") if "family" in tt else "other")
     teachers = set(t.loc[t["decoder"] == "ar", "model"])
     models = sorted(dict.fromkeys(tt["model"]), key=lambda m: (m not in teachers, m))
-    markers = iter(["s", "^", "D", "v", "P", "X"])
+    # the first model (the teacher, when the run has an AR row) a circle; markers repeat past the eleventh model
+    marks = ["o", "s", "^", "D", "v", "P", "X", "*", "h", "<", ">"]
+    marker = {m: marks[i % len(marks)] for i, m in enumerate(models)}
+    colour = {f: f"C{i}" for i, f in enumerate((*FAMILY_ORDER, "other"))}
+    colour.update({f: f"C{len(colour) + i}" for i, f in enumerate(sorted(set(tt["family"]) - set(colour)))})
     fig, ax = plt.subplots(figsize=(11, 5.5))
     top = float(tt[col].max())
     ceilings = {}
-    for i, model in enumerate(models):
-        g = tt[tt["model"] == model]
-        # teacher: the model of an AR row; without one, the models are named as they are
+    for (model, fam), g in tt.groupby(["model", "family"], sort=False):
+        ax.errorbar(g[col], 100 * g["success"], yerr=_yerr(g), fmt=marker.get(model, "s"), color=colour[fam],
+                    capsize=3)
+    handles = [Line2D([], [], color=colour[f], marker="o", ls="", label=f) for f in colour if f in set(tt["family"])]
+    for model in models:
         kind = "" if not teachers else "teacher" if model in teachers else "student"
         kind = "" if kind in ("", model) else f" ({kind})"
-        ax.errorbar(g[col], 100 * g["success"], yerr=_yerr(g),
-                    fmt="o" if model in teachers or not teachers and i == 0 else next(markers, "s"),
-                    color=f"C{i}", capsize=3, label=f"{model}{kind}")
+        handles.append(Line2D([], [], color="black", marker=marker.get(model, "s"), ls="", label=f"{model}{kind}"))
+        g = tt[tt["model"] == model]
         c = g["ceiling"].dropna() if col == "speedup" and "ceiling" in g else pd.Series(dtype=float)
         if len(c):
             ceilings[model] = float(c.iloc[0])
-            ax.axvline(ceilings[model], color=f"C{i}", ls="--", lw=1,
-                       label=f"one-pass ceiling, {model}: {ceilings[model]:.2f}x")
+            ax.axvline(ceilings[model], color="grey", ls=":", lw=1)
+            handles.append(Line2D([], [], color="grey", ls=":", label=f"one-pass ceiling, {model}: "
+                                                                     f"{ceilings[model]:.2f}x"))
             top = max(top, ceilings[model])
     if col == "speedup":
         ax.axvline(1.0, color="grey", lw=0.8)
@@ -169,21 +183,20 @@ def frontier_plot(path: Path, t: pd.DataFrame) -> Path | None:
     ax.set_ylim(lo_y, hi_y)
     ax.set_yticks([y for y in ax.get_yticks() if lo_y <= y <= 100])       # a success rate: no tick above 100
     annotations = []
-    for i, model in enumerate(models):
-        g = tt[tt["model"] == model]
+    for (_, fam), g in tt.groupby(["model", "family"], sort=False):
         xs, ys = g[col].to_numpy(float), 100 * g["success"].to_numpy(float)
         for group in clusters(xs, ys, 1.08 * top, hi_y - lo_y):
             x, y = float(xs[group].mean()), float(ys[group].mean())
             left = x > 0.75 * 1.08 * top                            # near the right edge: the label goes left
             ann = ax.annotate(shared_label([_short(g["method"].iloc[k]) for k in group]), (x, y), fontsize=7,
                               xytext=(-OFFSET[0] if left else OFFSET[0], OFFSET[1]), textcoords="offset points",
-                              ha="right" if left else "left", color=f"C{i}", zorder=3,
+                              ha="right" if left else "left", color=colour[fam], zorder=3,
                               bbox={"boxstyle": "square,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.85})
             annotations.append((ann, [(float(xs[k]), float(ys[k])) for k in group]))
     ax.set_xlabel(title)
     ax.set_ylabel("success rate % [95% CI]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))      # outside: it covers no point
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))   # outside: covers no point
     fig.tight_layout()
     spread_labels(ax, sorted(annotations, key=lambda a: a[0].xy))
     fig.savefig(path, dpi=110)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bench.execution.latency import describe
 from bench.report.ceiling import ceiling_markdown, ceiling_meta, ceiling_table, with_shares
 from bench.report.cells import cell
 from bench.report.frontier import frontier_plot, sigma_plot
@@ -17,14 +18,16 @@ from common.provenance import footer
 METRICS_DOC = DOCS / "metrics.md"
 
 
-def _definitions(path: Path = METRICS_DOC) -> str:
+def _definitions(path: Path = METRICS_DOC, marker: str = "definitions", title: str = "Metric definitions") -> str:
     """The metric definitions from docs/metrics.md (their one source), as written under every table."""
     text = path.read_text()
-    body = text.split("<!-- definitions: start -->\n", 1)[1].split("\n<!-- definitions: end -->", 1)[0]
-    return "Metric definitions:\n" + body.strip("\n")
+    body = text.split(f"<!-- {marker}: start -->\n", 1)[1].split(f"\n<!-- {marker}: end -->", 1)[0]
+    return f"{title}:\n" + body.strip("\n")
 
 
 DEFINITIONS = _definitions()
+# under the in-the-loop table of a run with a latency model (bench.execution.latency)
+LOOP_DEFINITIONS = _definitions(marker="latency", title="In-the-loop definitions")
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -39,7 +42,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 # decoders whose prefill call already decodes (one_forward's fused first pass): the time after their prefill is not
 # their decode, so the decode-only columns do not apply to them (blank, not a number: it read 44x)
-NO_DECODE_ONLY = ("one_forward", "speculative")
+NO_DECODE_ONLY = ("one_forward", "speculative", "parallel", "mask_predict", "block_diffusion")   # Decoder.fused
 
 
 # the speculative columns (decoders/speculative.py), under the table of a run that has such a row
@@ -81,6 +84,9 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame, order=None) -> pd.DataFr
                "hz": dd["hz"].mean(), "chunk_hz": dd["chunk_hz"].mean(),
                "latency_ms_median": 1e3 * dd["latency_s"].median(),
                "iterations": dd["iterations"].mean(), "fixed_tokens": dd["fixed_tokens"].mean(),
+               # runs before these columns have neither (their reports read as before)
+               "family": e["family"].iloc[0] if "family" in e else None,
+               "forward_calls": dd["forward_calls"].mean() if "forward_calls" in dd else math.nan,
                "fixed_by_input": dd["fixed_by_input"].mean() if "fixed_by_input" in dd else math.nan,
                "success": k / n, "success_lo": lo, "success_hi": hi, "episodes": n,
                "subgoals": e["subgoals"].mean(), "loop_hz": e["loop_hz"].mean(),
@@ -101,6 +107,43 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame, order=None) -> pd.DataFr
     t["speedup_decode"] = t["tok_s_decode_mean"] / (base["tok_s_decode_mean"].iloc[0] if len(base) else np.nan)
     t["reference"] = t.index.isin(base.index)        # the AR row every speedup divides by
     return t
+
+
+def loop_table(eps: pd.DataFrame, decs: pd.DataFrame, t: pd.DataFrame) -> pd.DataFrame:
+    """Under a latency model: per method (t's rows, in t's order) the modelled call time, the delay in control
+    steps, what the delays cost per episode (hold steps, stale actions dropped, actions replaced), the real task
+    time and success; empty for a run without a clock."""
+    if "delay_steps" not in decs or "task_time_s" not in eps:
+        return pd.DataFrame()
+    rows = []
+    for label in t["method"]:
+        e, d = eps[eps["method"] == label], decs[decs["method"] == label]
+        k, n = int(e["success"].sum()), len(e)
+        lo, hi = wilson(k, n)
+        solved = e.loc[e["success"].astype(bool), "task_time_s"]
+        rows.append({"method": label, "call_ms_model": 1e3 * d["delay_s"].median(),
+                     "delay_steps": d["delay_steps"].mean(), "delay_steps_max": d["delay_steps"].max(),
+                     "hold_steps": e["hold_steps"].mean(), "stale_dropped": e["stale_dropped"].mean(),
+                     "superseded": d.groupby(["task", "episode"])["superseded"].sum().mean(),
+                     "executed_per_call": d["executed"].mean(), "task_time_s": e["task_time_s"].mean(),
+                     "task_time_solved_s": solved.mean() if len(solved) else math.nan,
+                     "success": k / n, "success_lo": lo, "success_hi": hi, "episodes": n})
+    return pd.DataFrame(rows)
+
+
+def loop_markdown(lt: pd.DataFrame) -> str:
+    head = ["method", "call ms (latency model)", "delay steps mean", "max", "hold steps / episode",
+            "stale dropped / episode", "replaced / episode", "executed / call", "task s (solved)", "task s (all)",
+            "success [95% CI]", "episodes"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in lt.to_dict("records"):
+        lines.append("| " + " | ".join([
+            r["method"], cell(r["call_ms_model"], ".1f"), cell(r["delay_steps"], ".2f"),
+            cell(r["delay_steps_max"], ".0f"),
+            cell(r["hold_steps"], ".1f"), cell(r["stale_dropped"], ".1f"), cell(r["superseded"], ".1f"),
+            cell(r["executed_per_call"], ".2f"), cell(r["task_time_solved_s"], ".2f"), cell(r["task_time_s"], ".2f"),
+            success_ci(r), str(r["episodes"])]) + " |")
+    return "\n".join(lines)
 
 
 def task_table(eps: pd.DataFrame, order=None, tasks=None) -> pd.DataFrame:
@@ -125,8 +168,10 @@ def to_markdown(t: pd.DataFrame) -> str:
     has_agree = "agreement_ar" in t
     has_ceiling = "ceiling_share" in t and t["ceiling_share"].notna().any()
     has_spec = "accepted_per_verification" in t
+    has_calls = "forward_calls" in t and t["forward_calls"].notna().any()
     head = ["method", "model", "tok/s mean", "min", "max", "speedup", "tok/s decode-only", "speedup decode-only",
-            "chunk Hz", "action Hz", "iterations", "fixed", "fixed|in", "success [95% CI]", "subgoals", "episodes"] + \
+            "chunk Hz", "action Hz", "iterations"] + (["forward calls"] if has_calls else []) + \
+        ["fixed", "fixed|in", "success [95% CI]", "subgoals", "episodes"] + \
         (["% of ceiling"] if has_ceiling else []) + (["agreement ar"] if has_agree else []) + \
         (["accepted/verification", "draft ms"] if has_spec else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -134,7 +179,8 @@ def to_markdown(t: pd.DataFrame) -> str:
         cells = [r.method, r.model, cell(r.tok_s_mean), cell(r.tok_s_min), cell(r.tok_s_max),
                  cell(r.speedup, ".2f", "x"),
                  cell(r.tok_s_decode_mean), cell(r.speedup_decode, ".2f", "x"), cell(r.chunk_hz),
-                 cell(r.hz), cell(r.iterations, ".2f"), cell(r.fixed_tokens, ".2f"), cell(r.fixed_by_input, ".2f"),
+                 cell(r.hz), cell(r.iterations, ".2f"), *([cell(r.forward_calls, ".2f")] if has_calls else []),
+                 cell(r.fixed_tokens, ".2f"), cell(r.fixed_by_input, ".2f"),
                  f"{100 * r.success:.1f} [{100 * r.success_lo:.1f}, {100 * r.success_hi:.1f}]", cell(r.subgoals, ".2f"),
                  str(r.episodes)]
         if has_ceiling:
@@ -260,6 +306,9 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
     t, tt = method_table(eps, decs, c.get("methods")), task_table(eps, c.get("methods"), c.get("tasks"))
     ceil = ceiling_table(eps, decs, t)
     t = with_shares(t, ceil)
+    loop = loop_table(eps, decs, t)
+    if len(loop):                       # the in-the-loop columns in summary.csv too (success is t's already)
+        t = t.merge(loop.drop(columns=["success", "success_lo", "success_hi", "episodes"]), on="method", how="left")
     t.to_csv(out / "summary.csv", index=False)
     tt.to_csv(out / "summary_tasks.csv", index=False)
     parts = [f"## {c['suite']}: {len(c['tasks'])} task(s) x {c['episodes']} episode(s), {c['workers']} worker(s)"
@@ -270,6 +319,8 @@ def write_summary(out: str | Path, meta: dict | None = None, with_plots: bool = 
     errors = error_line(eps, t)
     if errors:
         parts.append(errors)
+    if len(loop):
+        parts += [f"In the loop: {describe(c.get('clock'))}:", loop_markdown(loop), LOOP_DEFINITIONS]
     if len(ceil):
         parts += ["One-pass ceiling per model, measured in this run (medians; see the definitions):",
                   ceiling_markdown(ceil)]

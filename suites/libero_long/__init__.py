@@ -31,6 +31,7 @@ def _make_expert(spec):
 
 
 def make_suite() -> Suite:
+    from suites.libero_long.scene import CONTROL_HZ  # robosuite: about 1 s, imported only when the suite is used
     from suites.libero_long.tasks import TASKS  # robosuite: about 1 s, imported only when the LIBERO-Long-like suite is used
     tasks = {}
     for spec in TASKS:
@@ -43,8 +44,9 @@ def make_suite() -> Suite:
             meta={"predicates": [str(p) for p in spec.goal], "distractors": list(spec.distractors),
                   "objects": [it.name for it in spec.items], "state_layout": layout,
                   "image": "lazy: rendered on first obs['image'] access; env.render_obs_image() for the current state"})
+    # action: OSC pose deltas (6; zero holds the pose) and the gripper (dim 6: -1 open, as at reset, +1 closed)
     suite = Suite(name=SUITE_NAME, action_dim=7, tasks=tasks, binary_action_dims=(6,), has_image=True,
-                  n_init_states=N_INIT_STATES)
+                  n_init_states=N_INIT_STATES, control_hz=float(CONTROL_HZ), hold_dims=(6,), rest=(-1.0,))
     for spec in TASKS:
         tasks[spec.name].make_env = partial(_make_env, spec, suite)
     return suite

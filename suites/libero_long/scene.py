@@ -50,6 +50,9 @@ def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])   # wxyz
 
 
+CONTROL_HZ = 20         # robosuite's control_freq: env steps per simulated second (LIBERO's own 20 Hz)
+
+
 class LongHorizonScene(ManipulationEnv):
     def __init__(self, items: list[Item], horizon: int = 520):
         self.items = list(items)
@@ -58,8 +61,8 @@ class LongHorizonScene(ManipulationEnv):
         super().__init__(
             robots="Panda", controller_configs=robosuite.controllers.load_composite_controller_config(controller="BASIC"),
             base_types="default", gripper_types="default", initialization_noise=None, use_camera_obs=False,
-            has_renderer=False, has_offscreen_renderer=False, control_freq=20, lite_physics=True, horizon=horizon,
-            ignore_done=True, hard_reset=False, renderer="mujoco")
+            has_renderer=False, has_offscreen_renderer=False, control_freq=CONTROL_HZ, lite_physics=True,
+            horizon=horizon, ignore_done=True, hard_reset=False, renderer="mujoco")
 
     # ---- model -------------------------------------------------------------------------------------------------
     def _load_model(self):

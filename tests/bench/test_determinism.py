@@ -17,6 +17,9 @@ from models.tokenizers import ActionTokenizer, InstructionTokenizer
 ON_METAWORLD = {"ar": "ar", "early_exit": "early_exit", "fastv": "fastv(k=1)", "jacobi": "jacobi",
                 "jacobi_commit": "jacobi_commit", "one_forward": "one_forward", "relaxed": "relaxed",
                 "speculative": "speculative(draft={draft})"}    # a second tiny model of other weights drafts
+# the discrete-diffusion decoders, on the tiny checkpoint made a chunk-attention model
+ON_METAWORLD_CHUNK = {"mask_predict": "mask_predict(steps=3)", "parallel": "parallel",
+                      "block_diffusion": "block_diffusion(block=2)"}
 NEEDS_CAMERA = {"token_reuse"}          # reuses camera tokens, which no Meta-World model has
 EPISODE = ["method", "task", "episode"]
 
@@ -33,8 +36,9 @@ def tiny_draft(tmp_path_factory):
                            ActionTokenizer(np.full(4, -1.0), np.full(4, 1.0)), InstructionTokenizer(max_len=12))
 
 
-def run(tiny_ckpt, tiny_draft, out, *more) -> int:
+def run(tiny_ckpt, tiny_draft, out, *more, chunk_ckpt=None) -> int:
     methods = [f"{spec.format(draft=tiny_draft)}@{tiny_ckpt}" for spec in ON_METAWORLD.values()] + ["random"]
+    methods += [f"{spec}@{chunk_ckpt}" for spec in ON_METAWORLD_CHUNK.values()] if chunk_ckpt else []
     return bench_run.main(["--suite", "metaworld", "--no-plots", "--tasks", "reach", "--episodes", "4",
                            "--out", str(out), "--methods", *methods, *more])
 
@@ -52,14 +56,14 @@ def calls(folder) -> list:
 
 
 @pytest.fixture(scope="module")
-def first(tiny_ckpt, tiny_draft, tmp_path_factory):
+def first(tiny_ckpt, tiny_draft, tiny_chunk_ckpt, tmp_path_factory):
     out = tmp_path_factory.mktemp("determinism") / "first"
-    assert run(tiny_ckpt, tiny_draft, out, "--workers", "1") == 0
+    assert run(tiny_ckpt, tiny_draft, out, "--workers", "1", chunk_ckpt=tiny_chunk_ckpt) == 0
     return out
 
 
 def test_every_registered_decoder_is_covered_or_refused_on_metaworld(tiny_ckpt, tmp_path, capsys):
-    assert set(REGISTRY) == set(ON_METAWORLD) | NEEDS_CAMERA
+    assert set(REGISTRY) == set(ON_METAWORLD) | set(ON_METAWORLD_CHUNK) | NEEDS_CAMERA
     for name in NEEDS_CAMERA:
         assert bench_run.main(["--suite", "metaworld", "--decoder", name, "--model", str(tiny_ckpt), "--tasks",
                                "reach", "--episodes", "1", "--out", str(tmp_path / name)]) == 2
@@ -68,7 +72,7 @@ def test_every_registered_decoder_is_covered_or_refused_on_metaworld(tiny_ckpt, 
 
 def test_the_first_run_has_every_method_with_token_ids(first):
     decs = pd.read_parquet(first / "decodes.parquet")
-    assert decs["method"].nunique() == len(ON_METAWORLD) + 1
+    assert decs["method"].nunique() == len(ON_METAWORLD) + len(ON_METAWORLD_CHUNK) + 1
     tokens = decs[decs["method"] != "random"]
     assert tokens["token_ids"].map(len).eq(tokens["tokens"]).all()        # each call's ids, all of them
     assert decs.loc[decs["method"] == "random", "token_ids"].isna().all()
@@ -76,8 +80,8 @@ def test_the_first_run_has_every_method_with_token_ids(first):
 
 @pytest.mark.parametrize("setting", [["--workers", "1"], ["--workers", "2"], ["--workers", "1", "--batch-envs", "4"]],
                          ids=["again", "workers2", "batch4"])
-def test_the_same_command_gives_the_same_run(tiny_ckpt, tiny_draft, first, tmp_path, setting):
+def test_the_same_command_gives_the_same_run(tiny_ckpt, tiny_draft, tiny_chunk_ckpt, first, tmp_path, setting):
     out = tmp_path / "run"
-    assert run(tiny_ckpt, tiny_draft, out, *setting) == 0
+    assert run(tiny_ckpt, tiny_draft, out, *setting, chunk_ckpt=tiny_chunk_ckpt) == 0
     assert outcomes(out) == outcomes(first)
     assert calls(out) == calls(first)

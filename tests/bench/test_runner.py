@@ -167,7 +167,7 @@ def test_failed_episode_is_recorded_and_run_goes_on(tiny_ckpt, tmp_path, monkeyp
 @pytest.mark.parametrize("args,needle", [
     (["--suite", "atari"], "unknown suite 'atari' — valid: metaworld"),
     (["--tasks", "fly"], "unknown task 'fly' in suite 'metaworld' — valid: reach"),
-    (["--decoder", "beam"], "unknown decoder 'beam' — valid: ar, ceed, consistency"),
+    (["--decoder", "beam"], "unknown decoder 'beam' — valid: ar, block_diffusion, ceed, consistency"),
     (["--decoder", "early_exit", "--sigma", "0", "--model", "teacher"], "positive integer"),
     (["--decoder", "ar", "--sigma", "8"], "no option(s) ['sigma']"),
     (["--methods", "jacobi(init=zeros"], "bad method 'jacobi(init=zeros'"),

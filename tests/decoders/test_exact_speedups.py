@@ -19,7 +19,8 @@ CASES = [("ar", {}), ("jacobi", {}), ("jacobi", {"init": "zeros"}), ("early_exit
          ("one_forward", {}), ("one_forward", {"sigma": 3}), ("relaxed", {"tau": 0}), ("relaxed", {"tau": 3}),
          ("jacobi_commit", {}), ("token_reuse", {"threshold": 2.0}), ("speculative", {"draft": "prev"}),
          ("speculative", {"draft": "prev", "then": "draft"}), ("speculative", {"draft": "self"}),
-         ("speculative", {"draft": "self", "then": "draft", "r": 1})]
+         ("speculative", {"draft": "self", "then": "draft", "r": 1}), ("mask_predict", {"steps": 3}),
+         ("mask_predict", {"steps": 2, "remask": False}), ("parallel", {}), ("block_diffusion", {"block": 2})]
 
 
 def with_instruction_kv(model, prefix):
@@ -31,14 +32,21 @@ def models64():
     return [random_model(size, 0.3, seed=7, dtype=torch.float64, image_size=16, patch=8) for size in ("tiny", "small")]
 
 
+@pytest.fixture(scope="module")
+def chunk64():
+    """The same models as chunk-attention (discrete-diffusion) ones, for the decoders of that kind."""
+    return [random_model(size, 0.3, seed=7, dtype=torch.float64, image_size=16, patch=8, attention="chunk")
+            for size in ("tiny", "small")]
+
+
 def test_cases_cover_every_registered_decoder():
     assert {name for name, _ in CASES} == set(REGISTRY)
 
 
 @pytest.mark.parametrize("name,opts", CASES, ids=[f"{n}{o}" for n, o in CASES])
-def test_instruction_cache_changes_no_output_float64(models64, name, opts):
+def test_instruction_cache_changes_no_output_float64(models64, chunk64, name, opts):
     dec = get_decoder(name)
-    for m in models64:
+    for m in models64 if dec.attention == "causal" else chunk64:
         if name == "fastv" and opts["k"] >= m.n_layers:
             continue                                  # the tiny model has 2 layers: k = 1 only
         for batch, seed in [(1, s) for s in range(4)] + [(4, 10 + s) for s in range(3)]:

@@ -7,20 +7,16 @@ import pytest
 from safetensors.torch import load_file
 
 import h5py
+from conftest import TINY_TRAIN
 from training import train
-from suites.collect import collect
 from suites.demos import load_demos
 
-TINY = ["--d-model", "32", "--layers", "1", "--heads", "2", "--batch", "8", "--steps", "6", "--eval-every", "3",
-        "--threads", "1"]
+TINY = TINY_TRAIN
 
 
 @pytest.fixture(scope="module")
-def demo_files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("demos")
-    collect("metaworld", ["reach"], 2, d / "a.hdf5", progress=False)
-    collect("metaworld", ["push"], 2, d / "b.hdf5", progress=False)
-    return f"{d / 'a.hdf5'},{d / 'b.hdf5'}"
+def demo_files(train_demo_files):
+    return train_demo_files
 
 
 def weights(path):
