@@ -21,6 +21,15 @@ the last prefix token's head-averaged attention at layer K-1 is read by a hook o
 layers >= K are masked from the pruned keys during the prefill (their hidden states are still computed: the wrapper
 does not reach inside the LM's layer loop) and the pruned entries are then removed from those layers' caches, so
 decoding attends to the kept tokens only. Other attention implementations are refused with the reason.
+
+Chunk attention (`attention="chunk"`, a discrete-diffusion policy, models/attention.py): causal over the prefix,
+bidirectional inside the action chunk (block-causal with `block`), given to the LM as a 4-D additive attention mask
+built from `models.attention.chunk_mask`, the one rule, with explicit position ids. `HFTokenModel(cfg)` then builds
+an `HFChunkModel`, which alone has `prefill_block`, `forward_masked` and `action_dim`. Its mask token is bin 256
+(`mask_id`, what the decoders write into slots) and enters the LM as id V - 257, the OpenVLA mapping one bin further:
+the id just below the action ids, which an LM built from scratch reserves by one more vocabulary row. Slot i predicts
+token i; logits are over the 256 bins only (the whole-vocabulary action space is refused: there a slot's argmax could
+be the mask id itself).
 """
 from __future__ import annotations
 
@@ -28,6 +37,7 @@ import copy
 import inspect
 import json
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -36,11 +46,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
+from models.attention import chunk_mask
 from models.tokenizers import N_BINS  # the action bins: the tokenizer's, the last N_BINS ids of the vocabulary
 
 FAMILIES = ("llama", "qwen2", "gpt2")
 ACTION_SPACES = ("bins", "vocab")
 ATTN = ("sdpa", "eager")
+ATTENTIONS = ("causal", "chunk")
 
 
 @dataclass
@@ -65,6 +77,8 @@ class HFConfig:
     dropout: float = 0.0
     attn: str = "sdpa"
     suite: str = ""
+    # causal (AR's family) or chunk: causal over the prefix, bidirectional inside the action chunk, with a mask token
+    attention: str = "causal"
     # our perception inputs the HF wrapper does not take (kept so policy, data and synthetic code read one config)
     image_size: ClassVar[int] = 0
     wrist_size: ClassVar[int] = 0
@@ -78,6 +92,8 @@ class HFConfig:
             raise ValueError(f"unknown family {self.family!r}; valid: {', '.join(FAMILIES)}")
         if self.attn not in ATTN:
             raise ValueError(f"unknown attention {self.attn!r}; valid: {', '.join(ATTN)}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"unknown attention {self.attention!r}; valid: {', '.join(ATTENTIONS)}")
 
     @property
     def tokens_per_chunk(self) -> int:
@@ -96,8 +112,14 @@ class HFConfig:
         return self.perception.stop + (1 if self.proprio_dim else 0)
 
     @property
+    def mask_id(self) -> int | None:
+        """A chunk model's mask token in the decoders' token space: one past the bins (LM id V - 1 - N_BINS)."""
+        return N_BINS if self.attention == "chunk" else None
+
+    @property
     def lm_vocab(self) -> int:
-        return self.instr_vocab + self.extra_vocab + N_BINS
+        # a chunk model's mask id, V - 1 - N_BINS, is one more row between the text ids and the action ids
+        return self.instr_vocab + self.extra_vocab + (self.attention == "chunk") + N_BINS
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -174,6 +196,13 @@ class HFTokenModel(nn.Module):
     # forward (False: the same tokens by construction, a reference for the gather in `_pruned_keys`)
     fastv_drop_entries = True
 
+    def __new__(cls, cfg: HFConfig | None = None, *args, **kwargs):
+        # the config picks the class, so every site that builds one from a config (training, checkpoints, random
+        # models) gets the chunk model's capabilities, and a causal model keeps lacking them: decoders test for
+        # prefill_block and action_dim with hasattr / getattr, and a causal model's decoding stays as it was
+        chunk = cls is HFTokenModel and cfg is not None and cfg.attention == "chunk"
+        return super().__new__(HFChunkModel if chunk else cls)
+
     def __init__(self, cfg: HFConfig, lm=None, action_space: str = "bins", seed: int | None = 0):
         super().__init__()
         self.cfg = cfg
@@ -181,9 +210,11 @@ class HFTokenModel(nn.Module):
         text = self.lm.config.get_text_config()
         self.V = cfg.vocab or text.vocab_size
         self.n_logits = self.lm.get_output_embeddings().weight.shape[0]    # padding included
-        if cfg.instr_vocab + N_BINS > self.V:
+        reserved = N_BINS + (cfg.mask_id is not None)                      # the action ids, and the mask's below them
+        if cfg.instr_vocab + reserved > self.V:
             raise ValueError(f"instruction ids 0..{cfg.instr_vocab - 1} overlap the action ids {self.V - N_BINS}.."
-                             f"{self.V - 1}; valid: a vocabulary of at least instr_vocab + {N_BINS} ids")
+                             f"{self.V - 1}{' or the mask id ' + str(self.V - reserved) if reserved > N_BINS else ''}"
+                             f"; valid: a vocabulary of at least instr_vocab + {reserved} ids")
         self.action_space = action_space
         d = self.lm.get_input_embeddings().embedding_dim
         self.d = d
@@ -216,6 +247,9 @@ class HFTokenModel(nn.Module):
     def action_space(self, v: str) -> None:
         if v not in ACTION_SPACES:
             raise ValueError(f"unknown action space {v!r}; valid: {', '.join(ACTION_SPACES)}")
+        if v != "bins" and self.cfg.attention == "chunk":
+            raise ValueError(f"action space {v!r}: a chunk-attention model's slots are filled by argmaxes over the "
+                             "decoders' token space, and the whole vocabulary holds the mask id itself; valid: bins")
         self._action_space = v
 
     @property
@@ -234,6 +268,15 @@ class HFTokenModel(nn.Module):
     def perception(self) -> slice:
         return self.cfg.perception
 
+    @property
+    def attention(self) -> str:
+        """causal or chunk: which decoders this model takes (decoders/base.py check_model refuses the other kind)."""
+        return self.cfg.attention
+
+    @property
+    def mask_id(self) -> int | None:
+        return self.cfg.mask_id
+
     @torch.no_grad()
     def prefill(self, prefix: dict, prune: Prune | None = None) -> tuple[torch.Tensor, HFCache]:
         """Encode the prefix into a fresh cache; -> (logits at the last prefix position (B, vocab_size), cache)."""
@@ -241,12 +284,15 @@ class HFTokenModel(nn.Module):
         kv = self._new_kv()
         if prune is not None:
             return self._prefill_pruned(x, kv, *prune)
-        out = self._lm(kv, inputs_embeds=x, logits_to_keep=1)
-        return self._token_logits(out.logits[:, -1]), HFCache(kv, x.shape[1])
+        S = x.shape[1]
+        out = self._lm(kv, inputs_embeds=x, logits_to_keep=1, **self._mask_kw(0, S, S, None))
+        return self._token_logits(out.logits[:, -1]), HFCache(kv, S)
 
     @torch.no_grad()
-    def forward(self, tokens: torch.Tensor, state: HFCache, start: int) -> torch.Tensor:
-        """Tokens (B, T) at positions start..start+T-1 on the cache rolled back to `start` -> logits (B, T, vocab)."""
+    def forward(self, tokens: torch.Tensor, state: HFCache, start: int, block: int | None = None) -> torch.Tensor:
+        """Tokens (B, T) at positions start..start+T-1 on the cache rolled back to `start` -> logits (B, T, vocab).
+        A chunk model's tokens see the whole cache and each other (`block`: block-causal among them, in blocks of
+        that many tokens counted from the first action position); a causal model refuses `block`."""
         T = tokens.shape[1]
         if start > state.length or start < state.prefix_len:
             raise ValueError(f"start {start} must lie in [prefix_len={state.prefix_len}, cache length={state.length}]")
@@ -254,8 +300,9 @@ class HFTokenModel(nn.Module):
             raise ValueError(f"positions up to {start + T} exceed the LM's {self.max_positions} positions")
         self.truncate(state, start)
         ids = self._ids(tokens)
+        mask = self._mask_kw(start, T, state.prefix_len, block)    # {} for a causal model: the LM's own mask
         if state.keep is None:
-            out = self._lm(state.kv, input_ids=ids)
+            out = self._lm(state.kv, input_ids=ids, **mask)
         else:
             with self._pruned_keys(state):
                 out = self._lm(state.kv, input_ids=ids)
@@ -298,8 +345,10 @@ class HFTokenModel(nn.Module):
 
     def _ids(self, tokens: torch.Tensor) -> torch.Tensor:
         if self.action_space == "bins":
-            if tokens.numel() and (tokens.min() < 0 or tokens.max() >= N_BINS):
-                raise ValueError(f"action tokens must be bins in [0, {N_BINS})")
+            top = N_BINS + (self.mask_id is not None)          # a chunk model's mask, bin N_BINS -> id V - 1 - N_BINS
+            if tokens.numel() and (tokens.min() < 0 or tokens.max() >= top):
+                raise ValueError(f"action tokens must be bins in [0, {N_BINS})"
+                                 + (f" or the mask id {N_BINS}" if top > N_BINS else ""))
             return self.bins_to_ids(tokens)
         return tokens
 
@@ -326,6 +375,12 @@ class HFTokenModel(nn.Module):
     def _lm(self, kv, **kw):
         return self.lm(**{self._cache_kw: kv}, use_cache=True, **kw)
 
+    def _mask_kw(self, first: int, rows: int, prefix_len: int, block: int | None) -> dict:
+        """Extra LM arguments for `rows` positions from `first`: none for a causal model (the LM's own mask)."""
+        if block is not None:
+            raise ValueError("block widths are for chunk-attention (discrete-diffusion) models; this one is causal")
+        return {}
+
     def embed_prefix(self, prefix: dict) -> torch.Tensor:
         c = self.cfg
         emb = self.lm.get_input_embeddings()
@@ -348,9 +403,11 @@ class HFTokenModel(nn.Module):
         inp = actions if action_inputs is None else action_inputs
         P = self.cfg.prefix_len
         x = torch.cat([self.embed_prefix(prefix), self.lm.get_input_embeddings()(self.bins_to_ids(inp[:, :-1]))], 1)
-        # only the n predicting positions and the 256 action rows of the head: a fifth of a training step's matmuls
-        # at our teacher's size (the base model's output is the head's input in llama, qwen2 and gpt2)
-        h = self.lm.base_model(inputs_embeds=x, use_cache=False).last_hidden_state[:, P - 1:]
+        return self._action_head(self.lm.base_model(inputs_embeds=x, use_cache=False).last_hidden_state[:, P - 1:])
+
+    def _action_head(self, h: torch.Tensor) -> torch.Tensor:
+        """Last hidden states -> logits over the bins: only the 256 action rows of the head, a fifth of a training
+        step's matmuls at our teacher's size (the base model's output is the head's input in llama, qwen2, gpt2)."""
         head = self.lm.get_output_embeddings()
         rows = slice(self.V - N_BINS, self.V)
         bias = None if getattr(head, "bias", None) is None else head.bias[rows].flip(0)
@@ -425,6 +482,82 @@ class HFTokenModel(nn.Module):
             return args, kwargs
         return _Hooks([mods[i].register_forward_pre_hook(gather_cols, with_kwargs=True)
                        for i in range(state.prune_layer, self.n_layers)])
+
+
+class HFChunkModel(HFTokenModel):
+    """A chunk-attention (discrete-diffusion) token model over an HF LM (module docstring); `HFTokenModel(cfg)` builds
+    one when cfg.attention == "chunk".
+
+    The mask reaches the LM as its 4-D attention mask (transformers 5.27, files under transformers/):
+    `create_causal_mask` returns a 4-D mask as it is, cache or not (masking_utils.py:828-830,
+    `_preprocess_mask_arguments`), and LlamaModel (models/llama/modeling_llama.py:382), Qwen2Model
+    (models/qwen2/modeling_qwen2.py:361-372) and GPT2Model (models/gpt2/modeling_gpt2.py:583) hand it to every layer.
+    It is additive (0 seen, the dtype's minimum hidden), not boolean: eager attention adds it to the scores
+    (modeling_llama.py:194-195, modeling_gpt2.py:61-62), sdpa passes it to F.scaled_dot_product_attention as
+    attn_mask with is_causal off since a mask is given (integrations/sdpa_attention.py:149, 184-190), and 4.x's
+    `_update_causal_mask` took a custom 4-D mask only in that form ("inverted form with max==0"; untested here).
+    Rows: the positions fed; columns: the cache, then those positions (a DynamicCache appends the new keys); one mask
+    broadcast over the batch. Position ids are passed explicitly (the LMs' default is the same numbers, arange from
+    the cache length: modeling_llama.py:377-380), so no position is ever read off a mask."""
+
+    def __init__(self, cfg: HFConfig, lm=None, action_space: str = "bins", seed: int | None = 0):
+        if cfg.attention != "chunk":
+            raise ValueError(f"HFChunkModel needs attention='chunk', not {cfg.attention!r}; valid: HFTokenModel(cfg)")
+        super().__init__(cfg, lm, action_space, seed)
+
+    @property
+    def action_dim(self) -> int:
+        """Tokens per action step: block_diffusion's blocks are whole time steps."""
+        return self.cfg.action_dim
+
+    def _mask_kw(self, first: int, rows: int, prefix_len: int, block: int | None) -> dict:
+        w = self.lm.get_input_embeddings().weight
+        return {"attention_mask": _additive_chunk_mask(first, rows, prefix_len, block or self.tokens_per_chunk,
+                                                       w.dtype, w.device),
+                "position_ids": torch.arange(first, first + rows, device=w.device)[None]}
+
+    @torch.no_grad()
+    def prefill(self, prefix: dict, prune: Prune | None = None) -> tuple[torch.Tensor, HFCache]:
+        if prune is not None:
+            raise ValueError("FastV prunes the prefill of a causal (autoregressive) model; this one is chunk-attention")
+        return super().prefill(prefix)
+
+    @torch.no_grad()
+    def prefill_block(self, prefix: dict, tokens: torch.Tensor, block: int | None = None
+                      ) -> tuple[torch.Tensor, HFCache]:
+        """The prefix and action tokens (B, T) (bins or mask_id) in one forward call -> (logits (B, T+1, 256) at
+        positions P-1..P+T-1, the cache of length P+T with prefix_len P): prefill + forward(tokens, cache, P) fused."""
+        x = self.embed_prefix(prefix)
+        S, T = x.shape[1], tokens.shape[1]
+        if S + T > self.max_positions:
+            raise ValueError(f"positions up to {S + T} exceed the LM's {self.max_positions} positions")
+        x = torch.cat([x, self.lm.get_input_embeddings()(self._ids(tokens))], 1)
+        kv = self._new_kv()
+        out = self._lm(kv, inputs_embeds=x, logits_to_keep=T + 1, **self._mask_kw(0, S + T, S, block))
+        return self._token_logits(out.logits), HFCache(kv, S)
+
+    def forward_masked(self, prefix: dict, inputs: torch.Tensor, block: int | torch.Tensor | None = None):
+        """The training pass, as models/transformer.py's: the prefix and the slots' inputs (B, n) (a bin, or mask_id
+        where the token is hidden) in one pass, no cache -> logits (B, n, 256), slot i's prediction of token i.
+        `block`: the block width in tokens, one for all or a (B,) tensor (default: the whole chunk, one block)."""
+        P, n = self.cfg.prefix_len, inputs.shape[1]
+        x = torch.cat([self.embed_prefix(prefix), self.lm.get_input_embeddings()(self._ids(inputs))], 1)
+        w = torch.full((x.shape[0],), n, dtype=torch.long) if block is None else block
+        seen = chunk_mask(0, P + n, P, w if isinstance(w, torch.Tensor) else torch.tensor([w]), x.device)
+        h = self.lm.base_model(inputs_embeds=x, attention_mask=_additive(seen, x.dtype), use_cache=False,
+                               position_ids=torch.arange(P + n, device=x.device)[None]).last_hidden_state
+        return self._action_head(h[:, P:])
+
+
+def _additive(seen: torch.Tensor, dtype) -> torch.Tensor:
+    """A boolean mask (True: attended) -> the additive one the LM's attention takes (0, or the dtype's minimum)."""
+    return torch.zeros(seen.shape, dtype=dtype, device=seen.device).masked_fill(~seen, torch.finfo(dtype).min)
+
+
+@lru_cache(maxsize=256)
+def _additive_chunk_mask(first: int, rows: int, prefix_len: int, block: int, dtype, device) -> torch.Tensor:
+    # the same few shapes recur at every call of a policy: built once each (never modified: the LM only reads it)
+    return _additive(chunk_mask(first, rows, prefix_len, block, device), dtype)[None, None]
 
 
 class _Hooks:
