@@ -29,15 +29,18 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from decoders import get_decoder
+
 PROFILES_FILE = Path(__file__).with_name("latency_profiles.json")
 LATENCY_KINDS = ("none", "measured", "profile:NAME")
 EXECUTIONS = ("sync", "async")
 ALIGNS = ("start", "time")
 
-# which forward calls a decoder's `iterations` count (the decode rows record the count, not the width):
-STEP_DECODERS = ("ar", "fastv", "token_reuse")       # one-token steps on the cache (AR's family)
-FUSED_DECODERS = ("one_forward", "speculative")      # the first counted pass rides on the prefill (one call)
-# every other decoder (Jacobi's family, early exit, relaxed, diffusion, a new one) is costed as block passes
+# which forward calls a decoder's `iterations` count (the decode rows record the count, not the width), from what the
+# decoder declares (decoders/base.py): the AR families' iterations are one-token steps on the cache; a fused
+# decoder's first counted pass rides on the prefill (one_forward, speculative, the discrete-diffusion decoders);
+# every other decoder (Jacobi's family, early exit, relaxed, a new one) is costed as block passes
+STEP_FAMILIES = ("autoregressive", "visual pruning", "token reuse")
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,7 @@ class Profile:
     prefill_s: float                 # the prefill (for published figures: image encoding and prefill together)
     step_s: float                    # one one-token forward on the cache (an AR step)
     block_s: float                   # one block forward over the chunk on the cache (a Jacobi pass)
-    fused_s: float                   # what a block adds when fused into the prefill (one_forward, speculative)
+    fused_s: float                   # what a block adds when fused into the prefill (a fused decoder's first pass)
     overhead_s: float = 0.0          # per call, outside the model (observation encoding, detokenizing)
     draft_scale: float = 1.0         # a draft model's pass / the target's (1: a draft of the target's size)
     source: str = ""
@@ -60,9 +63,10 @@ class Profile:
         if not decoder or not rec.get("tokens"):
             return 0.0
         passes = int(rec.get("iterations") or 0)
-        if decoder in STEP_DECODERS:
+        dec = get_decoder(decoder)
+        if dec.family in STEP_FAMILIES:
             model = self.prefill_s + passes * self.step_s
-        elif decoder in FUSED_DECODERS:             # iterations count the fused pass as one
+        elif dec.fused:                             # iterations count the fused pass as one
             model = self.prefill_s + (self.fused_s if passes else 0.0) + max(passes - 1, 0) * self.block_s
         else:
             model = self.prefill_s + passes * self.block_s

@@ -73,6 +73,13 @@ def calls_markdown(table: pd.DataFrame, methods: pd.DataFrame) -> str:
     budgets = sorted(table["budget"].unique())
     head = "| family | " + " | ".join(f"≤ {b} call{'s' if b > 1 else ''}" for b in budgets) + " |"
     lines = [head, "|---" * (len(budgets) + 1) + "|"]
+    refs = table["reference"].dropna().unique() if "reference" in table else []
+    for ref in refs:                                   # the reference's own row, at its own calls
+        r = methods[methods["method"] == ref].iloc[0]
+        lines.insert(0, f"Reference `{ref}`: {100 * r['success']:.1f}% [{100 * r['success_lo']:.1f}, "
+                        f"{100 * r['success_hi']:.1f}] at {r['calls']:.2f} forward calls per chunk, "
+                        f"{r['episodes']} episodes; each cell: the family's best within the budget, its paired "
+                        "difference in points [95% CI], the method and its mean calls.\n")
     for fam, g in table.groupby("family", sort=False):
         cells = []
         for b in budgets:

@@ -48,6 +48,12 @@ STUDENT_METHODS = [("consistency", "jacobi", {}, "student"), ("ceed(sigma=16)", 
                    ("relaxed(tau=2)@student", "relaxed", {"tau": 2}, "student")]
 # the student trained for one_forward's fused pass (issue 25 item 5), where one is shipped for the suite's teacher
 FUSED_METHODS = [("one_forward(sigma=1)@student_fused", "one_forward", {"sigma": 1}, "student_fused")]
+# the discrete-diffusion policy (issue 45), where the suite ships one: its agreement is with the teacher's AR
+DIFFUSION_METHODS = [("parallel@diffusion", "parallel", {}, "diffusion"),
+                     ("mask_predict(steps=2)@diffusion", "mask_predict", {"steps": 2}, "diffusion"),
+                     ("mask_predict(steps=4)@diffusion", "mask_predict", {"steps": 4}, "diffusion"),
+                     ("block_diffusion(block=1,steps=1)@diffusion", "block_diffusion", {"block": 1, "steps": 1},
+                      "diffusion")]
 BATCH = 16
 
 
@@ -114,7 +120,8 @@ def methods_for(suite: str):
     # the prefixes are the teacher's observations: the student rows need a student distilled from that teacher
     of_teacher = [rows for name, rows in (("student", STUDENT_METHODS), ("student_fused", FUSED_METHODS))
                   if has_student(suite, name) and student_teacher(suite, name) == "teacher"]
-    return METHODS + [m for rows in of_teacher for m in rows]
+    return METHODS + [m for rows in of_teacher for m in rows] + (DIFFUSION_METHODS if has_student(suite, "diffusion")
+                                                                  else [])
 
 
 def deterministic_figures(suite: str) -> dict[str, dict]:

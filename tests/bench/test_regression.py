@@ -62,3 +62,10 @@ def test_orderings_the_seed_claims(figures):
     if "consistency" in now:
         for label in ("ceed(sigma=16)", "ceed(sigma=8)", "ceed(sigma=2)", "ceed(sigma=1)"):
             assert now[label]["iteration_speedup"] >= base[label]["iteration_speedup"] - TOL
+    if "parallel@diffusion" in now:
+        # the diffusion decoders' calls are fixed by their settings, whatever the prefix
+        for label, calls in (("parallel@diffusion", 1), ("mask_predict(steps=2)@diffusion", 2),
+                             ("mask_predict(steps=4)@diffusion", 4), ("block_diffusion(block=1,steps=1)@diffusion", 4)):
+            assert now[label]["iterations_mean"] == now[label]["iterations_max"] == calls, label
+        # a second call refines: mask_predict at 2 calls agrees with the teacher's AR at least as well as 1 call
+        assert now["mask_predict(steps=2)@diffusion"]["agreement_ar"] >= now["parallel@diffusion"]["agreement_ar"] - 0.02
