@@ -7,13 +7,15 @@ costs n calls; Jacobi its passes + 1; CEED sigma = 1 two; one_forward sigma = 1 
 
     python -m bench.report.calls RUN [RUN ...] [--budgets 1,2,4] [--reference ar@teacher]
 
-Per family and budget: the method of best success among those whose mean calls per chunk are within the budget,
+Per family and budget: the method of best success among those whose mean calls per chunk lie above the previous
+budget and within this one (1: (0, 1], 2: (1, 2], 4: (2, 4]),
 with its success [95% interval] and its paired difference against the reference on the same episodes (several runs
 of one suite pooled: the same episodes, as a preset run gives). Writes calls.md beside the first run's summary.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -48,15 +50,17 @@ def method_calls(decs: pd.DataFrame, eps: pd.DataFrame) -> pd.DataFrame:
 
 
 def calls_table(t: pd.DataFrame, eps: pd.DataFrame, budgets=(1, 2, 4), reference: str | None = None) -> pd.DataFrame:
-    """Per family and budget: the best method within it (ties: fewer calls). `reference` (default: the AR row)
-    gives the paired difference."""
+    """Per family and budget: the best method whose mean calls per chunk lie above the budget before it and within
+    this one (1: (0, 1], 2: (1, 2], 4: (2, 4]), so each column shows what that many calls buy (ties: fewer calls).
+    `reference` (default: the AR row) gives the paired difference."""
     ref = reference or next((m for m, d in zip(t["method"], t["decoder"]) if d == "ar"), None)
     out = []
     order = [f for f in FAMILY_ORDER if f in set(t["family"])] + sorted(set(t["family"]) - set(FAMILY_ORDER))
     for fam in order:
         g = t[t["family"] == fam]
-        for b in budgets:
-            within = g[g["calls"] <= b + 1e-9]
+        # the last column: the family's best at any count (AR, Jacobi and speculative need more than a few calls)
+        for lo, b in [*zip((0, *budgets), budgets), (0, math.inf)]:
+            within = g[(g["calls"] > lo + 1e-9) & (g["calls"] <= b + 1e-9)]
             if within.empty:
                 out.append({"family": fam, "budget": b, "method": None})
                 continue
@@ -71,14 +75,15 @@ def calls_table(t: pd.DataFrame, eps: pd.DataFrame, budgets=(1, 2, 4), reference
 
 def calls_markdown(table: pd.DataFrame, methods: pd.DataFrame) -> str:
     budgets = sorted(table["budget"].unique())
-    head = "| family | " + " | ".join(f"≤ {b} call{'s' if b > 1 else ''}" for b in budgets) + " |"
+    head = "| family | " + " | ".join("any calls" if b == math.inf else f"{lo:g} < calls ≤ {b:g}" if lo
+                                     else f"≤ {b:g} call" for lo, b in zip((0, *budgets), budgets)) + " |"
     lines = [head, "|---" * (len(budgets) + 1) + "|"]
     refs = table["reference"].dropna().unique() if "reference" in table else []
     for ref in refs:                                   # the reference's own row, at its own calls
         r = methods[methods["method"] == ref].iloc[0]
         lines.insert(0, f"Reference `{ref}`: {100 * r['success']:.1f}% [{100 * r['success_lo']:.1f}, "
                         f"{100 * r['success_hi']:.1f}] at {r['calls']:.2f} forward calls per chunk, "
-                        f"{r['episodes']} episodes; each cell: the family's best within the budget, its paired "
+                        f"{r['episodes']} episodes; each cell: the family's best at that many calls, its paired "
                         "difference in points [95% CI], the method and its mean calls.\n")
     for fam, g in table.groupby("family", sort=False):
         cells = []

@@ -164,7 +164,9 @@ def frontier_plot(path: Path, t: pd.DataFrame) -> Path | None:
                     capsize=3)
     handles = [Line2D([], [], color=colour[f], marker="o", ls="", label=f) for f in colour if f in set(tt["family"])]
     for model in models:
-        kind = "" if not teachers else "teacher" if model in teachers else "student"
+        fams = set(tt.loc[tt["model"] == model, "family"])
+        kind = "" if not teachers else "teacher" if model in teachers else \
+            "diffusion policy" if fams == {"discrete diffusion"} else "student"
         kind = "" if kind in ("", model) else f" ({kind})"
         handles.append(Line2D([], [], color="black", marker=marker.get(model, "s"), ls="", label=f"{model}{kind}"))
         g = tt[tt["model"] == model]
