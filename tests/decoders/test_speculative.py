@@ -63,7 +63,8 @@ def test_r0_equals_greedy_ar_float64_on_our_models(models64, then):
                     assert (res.extra["accepted_first"] == n).all() and (res.forward_passes == 1).all()
                     assert (res.extra["accepted"] == n).all()
                 if name == "previous chunk":
-                    assert (res.extra["draft_passes"] == 0).all() and res.extra["draft_s"] < 1e-3
+                    # no draft model runs (a count, not a time: timings belong in the benchmark)
+                    assert (res.extra["draft_passes"] == 0).all() and res.extra["draft_s"] >= 0
     for name, (bad, total) in counts.items():
         assert total >= 200 and bad == 0, f"{name}: {bad}/{total} prefixes where speculative != AR in float64"
 
