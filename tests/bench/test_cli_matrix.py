@@ -73,7 +73,7 @@ def matrix() -> list[Command]:
         cmds.append(Command(name, tuple(argv), frozenset(SIGMA if name in SIGMA_DECODERS else TOKENS)))
     cmds += [Command(alias, (*MW, "--decoder", alias), frozenset(SIGMA)) for alias in ("consistency", "ceed")]
     cmds += [Command(policy, (*MW, "--decoder", policy)) for policy in ("expert", "random")]
-    cmds += [Command(f"preset {p}", (*MW, "--preset", p), frozenset(SIGMA)) for p in ("bench", "table7")]
+    cmds += [Command(f"preset {p}", (*MW, "--preset", p), frozenset(SIGMA)) for p in ("bench", "frontier", "table7")]
     # `make bench SUITE=libero_long`, cut to one task and one episode
     cmds.append(Command("make bench SUITE=libero_long", ("--suite", "libero_long", "--preset", "bench", "--episodes",
                                                          "1", "--workers", "0", "--tasks", LL_TASK), frozenset(SIGMA)))
