@@ -50,23 +50,30 @@ CASES = [(1, None, True, "cosine"), (2, None, True, "cosine"), (4, None, True, "
          (2, 4, True, "cosine")]
 
 
-@pytest.mark.parametrize("steps,block,remask,schedule", CASES)
-def test_cached_fused_decoding_equals_the_plain_reference(chunk_models, steps, block, remask, schedule):
+def check_against_reference(models: dict, rows, steps: int, block, remask: bool, schedule: str) -> int:
+    """mask_predict (block None) or block_diffusion on every model and (batch, seed) of `rows` equal the plain
+    reference, leave no mask token and make exactly blocks x steps calls; -> prefix rows checked."""
     checked = 0
-    for m in chunk_models:
-        for batch, seed in [(1, s) for s in range(6)] + [(5, 20 + s) for s in range(3)]:
+    for name, m in models.items():
+        for batch, seed in rows:
             pre = random_prefix(m.cfg, batch, seed)
             if block is None:
                 res, _, _ = MP.run(m, pre, steps=steps, remask=remask, schedule=schedule)
             else:
                 res, _, _ = BD.run(m, pre, block=block, steps=steps, remask=remask, schedule=schedule)
             ref = reference(m, pre, steps, block, remask, schedule)
-            assert torch.equal(res.tokens, ref), (steps, block, remask, schedule, batch, seed)
+            assert torch.equal(res.tokens, ref), (name, steps, block, remask, schedule, batch, seed)
             assert (res.tokens < m.vocab_size).all()              # no mask token left
             blocks = 1 if block is None else m.cfg.chunk // block
             assert (res.forward_passes == blocks * steps).all()   # every call, the fused first one included
             checked += batch
-    assert checked >= 40
+    return checked
+
+
+@pytest.mark.parametrize("steps,block,remask,schedule", CASES)
+def test_cached_fused_decoding_equals_the_plain_reference(chunk_models, steps, block, remask, schedule):
+    rows = [(1, s) for s in range(6)] + [(5, 20 + s) for s in range(3)]
+    assert check_against_reference(dict(enumerate(chunk_models)), rows, steps, block, remask, schedule) >= 40
 
 
 def test_parallel_is_one_call_of_every_slots_argmax(chunk_models):

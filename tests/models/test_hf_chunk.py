@@ -12,7 +12,7 @@ from decoders import get_decoder  # noqa: E402
 from models.attention import chunk_mask  # noqa: E402
 from models.hf import N_BINS, HFChunkModel, HFConfig, HFTokenModel, random_hf_model  # noqa: E402
 from models.synthetic import random_prefix  # noqa: E402
-from tests.decoders.test_diffusion import CASES, reference  # noqa: E402
+from tests.decoders.test_diffusion import CASES, check_against_reference  # noqa: E402
 
 MP, PAR, BD = get_decoder("mask_predict"), get_decoder("parallel"), get_decoder("block_diffusion")
 # RoPE with as many key/value heads as heads; RoPE with grouped keys and values (Qwen2's usual shape); learned
@@ -35,21 +35,8 @@ def models():
 def test_cached_fused_decoding_equals_the_plain_reference(models, steps, block, remask, schedule):
     """Per case: 14 prefixes (4 alone, 2 batches of 5) on each of 6 models (3 families x sdpa, eager): 84; 756 over
     the 9 cases."""
-    checked = 0
-    for (family, attn), m in models.items():
-        for batch, seed in [(1, s) for s in range(4)] + [(5, 20 + s) for s in range(2)]:
-            pre = random_prefix(m.cfg, batch, seed)
-            if block is None:
-                res, _, _ = MP.run(m, pre, steps=steps, remask=remask, schedule=schedule)
-            else:
-                res, _, _ = BD.run(m, pre, block=block, steps=steps, remask=remask, schedule=schedule)
-            ref = reference(m, pre, steps, block, remask, schedule)
-            assert torch.equal(res.tokens, ref), (family, attn, steps, block, remask, schedule, batch, seed)
-            assert (res.tokens < m.vocab_size).all()              # no mask token left
-            blocks = 1 if block is None else m.cfg.chunk // block
-            assert (res.forward_passes == blocks * steps).all()   # every call, the fused first one included
-            checked += batch
-    assert checked >= 40
+    rows = [(1, s) for s in range(4)] + [(5, 20 + s) for s in range(2)]
+    assert check_against_reference(models, rows, steps, block, remask, schedule) >= 40
 
 
 def test_parallel_is_one_call_of_every_slots_argmax(models):
