@@ -3,6 +3,12 @@
 A decoder is two steps on a TokenModel: `prefill(model, prefix, **options) -> (first_logits, state)` (default: the
 model's own prefill; FastV overrides it) and `decode(model, prefilled, n, **options) -> DecodeResult`. Options are
 declared with types and checks, so an unknown decoder or a bad option fails before any work, listing what is valid.
+
+Variable-length chunks (a model with an `end_token`, e.g. FAST tokens, models/fast.py): n is the most tokens a chunk
+takes, and a chunk ends at its first end token. AR stops there; an iterative decoder stops once a pass leaves the
+tokens up to and including its first end token unchanged (`stable`: greedy Jacobi's fixed point on that prefix is
+AR's output, which ends there too). `Decoder.run` writes every decoder's output the same way (`finish`): end tokens
+after the first, and each row's length (its tokens up to and including the first end; n where there is none).
 """
 from __future__ import annotations
 
@@ -24,6 +30,8 @@ class DecodeResult:
     converged: torch.Tensor | None = None      # (B,) bool, iterative decoders only
     prefill_logits: torch.Tensor | None = None  # the prefill's logits, set by Decoder.run after its clock stops (a
                                                # caller's check of them, e.g. for NaN, costs no decoder time)
+    lengths: torch.Tensor | None = None        # (B,) tokens up to and including the first end token (n where there
+                                               # is none), set by Decoder.run for a model with an end token
     extra: dict | None = None                  # a decoder's own per-call records, name -> (B,) tensor (one value per
                                                # batch row) or a number (the whole call's); the policy copies them
                                                # into each call's decode row (speculative: accepted tokens, draft time)
@@ -59,6 +67,8 @@ class Decoder:
                                                # the chunk costs forward_passes + 1 (the prefill)
     attention: str = "causal"                  # the models it decodes: causal (AR's family) or chunk (discrete
                                                # diffusion, models/attention.py); the other kind is refused
+    bins_only: str = ""                        # why it needs fixed-length chunks of ordinal bins (its rule reads
+                                               # bin distances or time steps): a model with an end token is refused
 
     def check_model(self, model) -> None:
         """Refuse a model of the other attention kind: AR's rule on a diffusion model (or the reverse) would run and
@@ -69,6 +79,11 @@ class Decoder:
             raise ValueError(f"decoder {self.name!r} decodes {self.attention}-attention models and this one is a "
                              f"{kind}-attention ({'discrete-diffusion' if kind == 'chunk' else 'autoregressive'}) "
                              f"model; valid decoders for it: {', '.join(valid)}")
+        if self.bins_only and end_token(model) is not None:
+            valid = sorted(n for n, d in REGISTRY.items() if d.attention == kind and not d.bins_only)
+            raise ValueError(f"decoder {self.name!r} needs fixed-length chunks of action bins ({self.bins_only}), and "
+                             f"this model's chunks are variable-length tokens ending in an end token (FAST); valid "
+                             f"decoders for it: {', '.join(valid)}")
 
     def resolve(self, model=None, **given) -> dict:
         """Validated options with defaults filled in; raises ValueError naming the problem and what is valid."""
@@ -126,7 +141,41 @@ class Decoder:
         _sync(res.tokens)
         t2 = time.perf_counter()
         res.prefill_logits = pre[0]
+        end = end_token(model)
+        if end is not None:
+            res.tokens, res.lengths = finish(res.tokens, end)
         return res, t1 - t0, t2 - t1
+
+
+def end_token(model) -> int | None:
+    """The model's end token (variable-length chunks), None for fixed-length ones."""
+    return getattr(model, "end_token", None)
+
+
+def first_end(tokens: torch.Tensor, end: int) -> torch.Tensor:
+    """(B, n) -> (B,) index of each row's first end token, n where there is none."""
+    is_end = tokens == end
+    return torch.where(is_end.any(1), is_end.int().argmax(1), torch.full_like(is_end[:, 0], tokens.shape[1],
+                                                                               dtype=torch.long))
+
+
+def stable(new: torch.Tensor, cur: torch.Tensor, end: int | None) -> torch.Tensor:
+    """(B,) bool: a pass from `cur` to `new` changed nothing that counts: no token (fixed length), or no token up to
+    and including new's first end token (a variable-length chunk; the rest are padding)."""
+    same = new == cur
+    if end is None:
+        return same.all(1)
+    counted = torch.arange(new.shape[1], device=new.device)[None] <= first_end(new, end)[:, None]
+    return (same | ~counted).all(1)
+
+
+def finish(tokens: torch.Tensor, end: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A variable-length chunk as every decoder returns it: (tokens with every position after the first end token set
+    to the end token, (B,) lengths up to and including it; n where there is none)."""
+    first = first_end(tokens, end)
+    n = tokens.shape[1]
+    after = torch.arange(n, device=tokens.device)[None] > first[:, None]
+    return torch.where(after, torch.full_like(tokens, end), tokens), torch.where(first < n, first + 1, first)
 
 
 def _sync(t: torch.Tensor) -> None:

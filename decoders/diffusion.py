@@ -137,5 +137,5 @@ BLOCK_DIFFUSION = register(Decoder(
      "steps": Option(int, 2, _steps_ok, "a positive integer", "forward calls per block (the fused one included)"),
      "remask": REMASK, "schedule": SCHEDULE},
     prefill=prefill_masked, attention="chunk", fused=True,
-    family="discrete diffusion",
+    family="discrete diffusion", bins_only="its blocks are time steps of action_dim tokens; a FAST token is no step",
     help="AR over blocks of time steps with the cache, mask_predict inside each (block diffusion)"))

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import DecodeResult, Decoder, Option, register
+from .base import DecodeResult, Decoder, Option, end_token, register, stable
 
 INITS = ("random", "zeros", "prev")
 
@@ -49,11 +49,17 @@ def initial_guess(batch: int, n: int, vocab: int, init: str, seed, previous: tor
     return guess
 
 
+def guess_step(model) -> int | None:
+    """Tokens per action step for init=prev (the last step repeated); None for variable-length chunks (FAST tokens
+    stand for no step), whose guess is then the whole previous chunk."""
+    return None if end_token(model) is not None else getattr(model, "action_dim", None)
+
+
 def prefill_guess(model, prefilled, n: int, init: str, seed: int, previous=None) -> torch.Tensor:
     """The initial guess with token 0 set from the prefill logits (it is final: nothing before it can change)."""
     logits, _ = prefilled
     guess = initial_guess(logits.shape[0], n, model.vocab_size, init, seed, previous,
-                          getattr(model, "action_dim", None)).to(logits.device)
+                          guess_step(model)).to(logits.device)
     guess[:, 0] = logits.argmax(-1)
     return guess
 
@@ -61,12 +67,12 @@ def prefill_guess(model, prefilled, n: int, init: str, seed: int, previous=None)
 def iterate(model, cache, start: int, guess: torch.Tensor, max_passes: int, tol: int = 0,
             done: torch.Tensor | None = None) -> DecodeResult:
     """Jacobi passes on the cache from `guess` (B, n), whose token 0 is final, until a pass moves no token more
-    than `tol` (0: changes nothing) or `max_passes` ran. Elements in `done` (B,) bool start stopped.
+    than `tol` (0: changes nothing; up to the first end token for a variable-length chunk) or `max_passes` ran. Elements in `done` (B,) bool start stopped.
 
     Few tensor ops per pass on purpose (at batch 1 a model this small costs little more than its op count): while
     every element iterates there is no scatter and no per-element pass count, and one sum says whether all or some
     elements stopped."""
-    B = guess.shape[0]
+    B, end = guess.shape[0], end_token(model)
     stopped = torch.zeros(B, dtype=torch.bool) if done is None else done.clone()
     passes, ran = None, 0                      # passes: per element, made once some element stops early
     rows, active, cur, sub = [guess], None, guess, cache          # active None: every element still iterates
@@ -79,7 +85,7 @@ def iterate(model, cache, start: int, guess: torch.Tensor, max_passes: int, tol:
             break
         pred = model.forward(cur[:, :-1], sub, start).argmax(-1)      # (b, n-1): tokens 1..n-1
         new = torch.cat([cur[:, :1], pred], 1)
-        same = (new == cur).all(1) if tol == 0 else ((new - cur).abs() <= tol).all(1)
+        same = stable(new, cur, end) if tol == 0 else ((new - cur).abs() <= tol).all(1)
         if active is None:                                             # the common case: no scatter needed
             state, ran = new, ran + 1
         else:

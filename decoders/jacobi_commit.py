@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import DecodeResult, Decoder, register
+from .base import DecodeResult, Decoder, end_token, register, stable
 from .jacobi import INIT_OPTIONS, prefill_guess
 
 
@@ -21,7 +21,7 @@ def decode_jacobi_commit(model, prefilled, n: int, init: str = "random", seed: i
         pred = model.forward(guess[:, c:n - 1], cache, start + c).argmax(-1)   # predicts tokens c+1..n-1
         new = torch.where(done[:, None], guess, torch.cat([guess[:, :c + 1], pred], 1))   # converged rows stay
         passes += (~done).long()
-        done |= (new == guess).all(1)
+        done |= stable(new, guess, end_token(model))
         # the unchanged leading run of a pass is final (each of its tokens was predicted from final tokens), and so
         # is its KV, computed on those same tokens; keep >= 1 token to feed, for the confirming pass
         same = (new == guess).long().cumprod(1).sum(1)

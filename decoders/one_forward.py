@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from .base import DecodeResult, Decoder, Option, register
-from .jacobi import INIT_OPTIONS, initial_guess, iterate
+from .base import DecodeResult, Decoder, Option, end_token, register, stable
+from .jacobi import INIT_OPTIONS, guess_step, initial_guess, iterate
 
 
 def _batch(prefix: dict) -> int:
@@ -22,7 +22,7 @@ def _batch(prefix: dict) -> int:
 def prefill_one_forward(model, prefix, init: str = "random", seed: int = 0, previous=None, **_):
     """-> (logits of the fused pass (B, n, V), cache rolled to the prefix's end, the guess (B, n))."""
     n = model.tokens_per_chunk
-    guess = initial_guess(_batch(prefix), n, model.vocab_size, init, seed, previous, getattr(model, "action_dim", None))
+    guess = initial_guess(_batch(prefix), n, model.vocab_size, init, seed, previous, guess_step(model))
     if hasattr(model, "prefill_block"):
         logits, cache = model.prefill_block(prefix, guess[:, :-1])
     else:
@@ -36,7 +36,7 @@ def decode_one_forward(model, prefilled, n: int, sigma: int = 1, **_) -> DecodeR
     if guess.shape[1] != n:
         raise ValueError(f"one_forward guesses the model's whole chunk ({guess.shape[1]} tokens), not n = {n}")
     first = logits.argmax(-1)                                           # (B, n): the fused pass's output
-    rest = iterate(model, cache, cache.prefix_len, first, sigma - 1, done=(first == guess).all(1))
+    rest = iterate(model, cache, cache.prefix_len, first, sigma - 1, done=stable(first, guess, end_token(model)))
     return DecodeResult(rest.tokens, rest.forward_passes + 1, torch.cat([guess[:, None], rest.trajectory], 1),
                         rest.converged)
 

@@ -21,5 +21,5 @@ RELAXED = register(Decoder(
     "relaxed", decode_relaxed,
     {"tau": Option(int, 1, lambda v, m: v >= 0, "an integer >= 0 (bins; 0 = Jacobi)",
                    "stop when no token moved more than tau bins in the last pass"), **INIT_OPTIONS},
-    iterative=True, family="Jacobi",
+    iterative=True, family="Jacobi", bins_only="its stop rule reads bin distances; FAST ids are not ordinal",
     help="Jacobi stopped when no token moves more than tau bins between passes (relaxed convergence)"))

@@ -36,8 +36,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .base import Decoder, DecodeResult, Option, register
-from .jacobi import INIT_OPTIONS, initial_guess
+from .base import Decoder, DecodeResult, Option, end_token, first_end, register
+from .jacobi import INIT_OPTIONS, guess_step, initial_guess
 
 THEN = ("jacobi", "draft")
 
@@ -122,7 +122,7 @@ def prefill_speculative(model, prefix, draft="student", init: str = "prev", seed
     instr = prefix["instruction"]
     n = model.tokens_per_chunk
     guess = initial_guess(instr.shape[0], n, model.vocab_size, init, seed, previous,
-                          getattr(model, "action_dim", None)).to(instr.device)
+                          guess_step(model)).to(instr.device)
     t0 = time.perf_counter()
     dcache, dpasses = None, torch.zeros(instr.shape[0], dtype=torch.long)
     if draft == "prev":
@@ -176,7 +176,7 @@ def decode_speculative(model, prefilled, n: int, r: int = 0, then: str = "jacobi
     if prop.tokens.shape[1] != n:
         raise ValueError(f"speculative verifies the model's whole chunk ({prop.tokens.shape[1]} tokens), not n = {n}")
     B, dev = prop.tokens.shape[0], prop.tokens.device
-    P, pos = cache.prefix_len, torch.arange(n, device=dev)
+    P, pos, end = cache.prefix_len, torch.arange(n, device=dev), end_token(model)
     cur, pred = prop.tokens, logits.argmax(-1)           # the guess and the target's token at every position
     k = torch.zeros(B, dtype=torch.long, device=dev)    # tokens committed per active row
     idx = torch.arange(B, device=dev)                   # the active rows' places in the batch
@@ -189,7 +189,8 @@ def decode_speculative(model, prefilled, n: int, r: int = 0, then: str = "jacobi
     for _ in range(n):                                   # each verification commits >= 1 token
         ok = accepted_mask(model, cur, pred, r) | (pos[None] < k[:, None])
         a = ok.long().cumprod(1).sum(1)                 # leading run accepted (>= k)
-        got = (a - k).cpu()
+        # tokens accepted, the padding after an accepted end token not counted (FAST)
+        got = ((a if end is None else torch.minimum(a, first_end(cur, end) + 1)) - k).clamp(min=0).cpu()
         accepted[idx.cpu()] += got
         if first is None:
             first = got.clone()
@@ -203,6 +204,8 @@ def decode_speculative(model, prefilled, n: int, r: int = 0, then: str = "jacobi
         state[idx] = new
         rows.append(state)
         done = k == n
+        if end is not None:                              # a committed end token ends the chunk (FAST)
+            done |= ((new == end) & (pos[None] < k[:, None])).any(1)
         n_done = int(done.sum())
         if n_done == len(k):
             break
@@ -241,7 +244,8 @@ SPECULATIVE = register(Decoder(
                      "method's action tokenizer, chunk, vocabulary and inputs, or prev (the previous chunk's last "
                      "step repeated, no second model)", "the draft that proposes each chunk", model=True,
                      words=("prev",)),
-     "r": Option(int, 0, lambda v, m: v >= 0, "an integer >= 0 (bins; 0 = exact, the target's greedy AR)",
+     "r": Option(int, 0, lambda v, m: v >= 0 and (v == 0 or m is None or end_token(m) is None),
+                 "an integer >= 0 (bins; 0 = exact, the target's greedy AR); 0 on FAST tokens, which are not bins",
                  "relaxed acceptance: a draft action token within r bins of the target's argmax is accepted"),
      "then": Option(str, "jacobi", lambda v, m: v in THEN, "one of " + ", ".join(THEN),
                     "after a rejection: the target's Jacobi from there, or a new continuation from the draft"),

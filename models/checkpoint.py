@@ -14,6 +14,7 @@ from safetensors.torch import load_file, save_file
 
 from common.paths import ROOT
 from models.hf import HF_FORMAT, HFConfig, load_hf_model, save_hf_checkpoint
+from models.fast import load_action_tokenizer
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from models.transformer import ModelConfig, TokenModel
 
@@ -58,7 +59,7 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
         if cfg.get("format") not in (FORMAT, HF_FORMAT):
             raise CheckpointError(f"{cfg_file}: format {cfg.get('format')!r}; valid: {FORMAT!r} or {HF_FORMAT!r}")
         mcfg = _model_config(cfg)
-        atok = ActionTokenizer.from_state_dict(cfg["action_tokenizer"])
+        atok = load_action_tokenizer(cfg["action_tokenizer"])
         itok = InstructionTokenizer(**cfg["instruction_tokenizer"])
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CheckpointError(f"{cfg_file}: corrupt or incomplete config ({type(e).__name__}: {e}); valid: the "
@@ -72,6 +73,12 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
     if atok.action_dim != mcfg.action_dim:
         raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}; "
                               "valid: a tokenizer of the model's action_dim")
+    fast = getattr(atok, "kind", "") == "fast"
+    if fast != bool(getattr(mcfg, "max_tokens", 0)) or fast and (atok.vocab_size, atok.max_tokens) != (
+            mcfg.vocab_size, mcfg.max_tokens):
+        raise CheckpointError(f"{cfg_file}: the action tokenizer ({'FAST' if fast else '256 bins'}) does not fit the "
+                              f"model (vocab_size {mcfg.vocab_size}, max_tokens {getattr(mcfg, 'max_tokens', 0)}); "
+                              "valid: the tokenizer the model was trained with")
     if hf:
         try:
             model = load_hf_model(path, cfg["model"], attn=attn)

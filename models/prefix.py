@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from models.tokenizers import ActionTokenizer
-
 PREFIX_KEYS = ("state", "objects", "proprio", "image", "wrist_image", "prev_action")
 IMAGE_KEYS = ("image", "wrist_image")      # uint8 frames, kept as bytes until the model normalises them
 
@@ -31,11 +29,20 @@ def to_prefix(batch: dict, device="cpu") -> dict[str, torch.Tensor]:
     return pre
 
 
-def action_tokens(tok: ActionTokenizer, actions: np.ndarray) -> torch.Tensor:
-    """(N, chunk, A) actions -> (N, chunk*A) tokens, step-major (all dims of step 0, then step 1, ...)."""
+def action_tokens(tok, actions: np.ndarray) -> torch.Tensor:
+    """(N, chunk, A) actions -> (N, n) tokens: 256 bins step-major (all dims of step 0, then step 1, ...), n = chunk*A;
+    or FAST tokens (models/fast.py), n = max_tokens, each chunk ended and padded by the end token."""
+    if getattr(tok, "kind", "") == "fast":
+        return torch.as_tensor(tok.encode_chunks(actions))
     return torch.as_tensor(tok.encode(actions).reshape(len(actions), -1))
 
 
-def tokens_to_actions(tok: ActionTokenizer, tokens: torch.Tensor | np.ndarray, action_dim: int) -> np.ndarray:
+def tokens_to_actions(tok, tokens: torch.Tensor | np.ndarray, action_dim: int, malformed: bool = False):
+    """(N, n) tokens -> (N, chunk, A) actions; `malformed`: also what FAST could not read (models.fast.Malformed;
+    None for bins, which always decode)."""
     t = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
-    return tok.decode(t.reshape(len(t), -1, action_dim))
+    if getattr(tok, "kind", "") == "fast":
+        actions, bad = tok.decode_chunks(t)
+    else:
+        actions, bad = tok.decode(t.reshape(len(t), -1, action_dim)), None
+    return (actions, bad) if malformed else actions

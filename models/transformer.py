@@ -69,10 +69,17 @@ class ModelConfig:
     # attention (models/attention.py): causal over the prefix, bidirectional inside the action chunk (or block-causal
     # over blocks of it), with a mask token (id vocab_size) for the slots still to decode; slot i predicts token i
     attention: str = "causal"
+    # variable-length action tokens (FAST, models/fast.py): the most tokens a chunk takes, its end token included; the
+    # end token is the last id (vocab_size - 1). 0: fixed-length chunks of action_dim x chunk bins
+    max_tokens: int = 0
 
     @property
     def tokens_per_chunk(self) -> int:
-        return self.action_dim * self.chunk
+        return self.max_tokens or self.action_dim * self.chunk
+
+    @property
+    def end_token(self) -> int | None:
+        return self.vocab_size - 1 if self.max_tokens else None
 
     @property
     def n_state_tokens(self) -> int:
@@ -357,6 +364,12 @@ class TokenModel(nn.Module):
     def action_dim(self) -> int:
         """Tokens per action step (optional in the contract: a guess from the previous chunk's last step needs it)."""
         return self.cfg.action_dim
+
+    @property
+    def end_token(self) -> int | None:
+        """Variable-length chunks (optional in the contract): the id that ends a chunk; tokens_per_chunk is then the
+        most a chunk takes. None: every chunk is tokens_per_chunk tokens."""
+        return self.cfg.end_token
 
     @torch.no_grad()
     def prefill(self, prefix: dict, prune: Prune | None = None) -> tuple[torch.Tensor, KVCache]:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from common.cli import Parser, Refused, command, int_at_least, number_in, output_path, refusing
 from common.provenance import git_revision
+from decoders.base import end_token, finish
 from decoders.jacobi import decode_jacobi
 from models.checkpoint import SHIPPED, checkpoint_path, load_checkpoint, recorded_path, save_checkpoint
 from models.device import add_device_args, check_device, model_device
@@ -82,6 +83,8 @@ def collect_trajectories(teacher, atok, data: dict, gt_tokens: torch.Tensor, idx
             b = idx[s:s + batch]
             pre = _prefix_batch(data, b, model_device(teacher))
             res = decode_jacobi(teacher, teacher.prefill(pre), n, init="random", seed=seed + s)
+            if end_token(teacher) is not None:       # a FAST chunk's fixed point: end tokens after its first
+                res.tokens = finish(res.tokens, end_token(teacher))[0]
             traj = res.trajectory.cpu().numpy()
             traj = np.concatenate([traj, np.repeat(traj[:, -1:], R - traj.shape[1], 1)], 1)
             teacher_act = tokens_to_actions(atok, res.tokens, teacher.cfg.action_dim)

@@ -29,6 +29,9 @@ from models.device import add_device_args, check_device
 from models.hf import HFConfig, HFTokenModel
 from models.perception import load_perception
 from models.prefix import IMAGE_KEYS, action_tokens, to_prefix
+from models.fast import DEFAULT_SCALE as FAST_SCALE
+from models.fast import DEFAULT_VOCAB as FAST_VOCAB
+from models.fast import FastTokenizer, token_figures
 from models.tokenizers import ActionTokenizer, InstructionTokenizer
 from models.transformer import ModelConfig, TokenModel
 from suites import get_suite
@@ -63,13 +66,15 @@ SUITE_CONFIGS = {
 
 ARCHS = ("ours", "llama", "qwen2", "gpt2")
 OBJECTIVES = ("ar", "mask")   # ours: models/transformer.py; the others: models/hf.py
+ACTION_TOKENIZERS = ("bins", "fast")
 HF_OBS = ("state", "proprio")               # the perception the HF wrapper's projector takes
 
 
 def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads, instr_len, dropout=0.1,
                state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear", patch: int = 8,
-               attention: str = "causal"):
+               attention: str = "causal", action_tok=None):
     a = samples["actions"]
+    fast = getattr(action_tok, "kind", "") == "fast"   # FAST tokens (models/fast.py): its vocabulary and max length
     if arch != "ours":
         return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
                                          dropout, arch), samples, obs_keys)
@@ -82,7 +87,8 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                       object_cols=samples["objects"].shape[2] - 1 if "objects" in obs_keys else 0,
                       image_size=samples["image"].shape[1] if "image" in obs_keys else 0,
                       wrist_size=samples["wrist_image"].shape[1] if "wrist_image" in obs_keys else 0,
-                      image_encoder=image_encoder, patch=patch, attention=attention)
+                      image_encoder=image_encoder, patch=patch, attention=attention,
+                      **(dict(vocab_size=action_tok.vocab_size, max_tokens=action_tok.max_tokens) if fast else {}))
     return _normalised(TokenModel(cfg), samples, obs_keys)
 
 
@@ -191,6 +197,13 @@ def parse(argv) -> argparse.Namespace:
                     help="ar: next-token cross-entropy (the AR teacher); mask: the masked-chunk objective of a "
                          "discrete-diffusion policy (training/masked.py), causal over the prefix and bidirectional "
                          "in the chunk, for mask_predict / parallel / block_diffusion")
+    ap.add_argument("--action-tokenizer", choices=ACTION_TOKENIZERS, default="bins",
+                    help="bins: 256 bins per dimension and step (OpenVLA's); fast: FAST-style DCT + BPE tokens, a "
+                         "variable-length chunk ending in an end token (models/fast.py), fitted on the training chunks")
+    ap.add_argument("--fast-scale", type=number_in(0, lo_open=True),
+                    help=f"FAST: the DCT coefficients' scale before rounding (default {FAST_SCALE:g}, FAST's)")
+    ap.add_argument("--fast-vocab", type=int_at_least(2),
+                    help=f"FAST: the BPE vocabulary size, the end token not included (default {FAST_VOCAB}, FAST's)")
     ap.add_argument("--arch", default="ours", help=f"the network: {' | '.join(ARCHS)} (ours: models/transformer.py; "
                                                    "the others a `transformers` LM of that family, models/hf.py)")
     add_device_args(ap, "training")
@@ -246,6 +259,14 @@ def training_config(a) -> tuple[dict, str]:
             raise Refused(f"--objective {a.objective} cannot be combined with "
                           + ", ".join("--" + f.replace("_", "-") for f in bad), "those options with --objective ar")
         d["objective"] = a.objective    # in the hyper record: a resume with another objective is refused
+    if a.action_tokenizer == "fast":    # in the hyper record: a resume with other tokens is refused
+        if a.arch != "ours":
+            raise Refused(f"--action-tokenizer fast is for our transformer, not --arch {a.arch} (its adapter maps "
+                          "the 256 bins onto the LM's last ids)", "--arch ours, or --action-tokenizer bins")
+        d.update(action_tokenizer="fast", fast_scale=a.fast_scale or FAST_SCALE, fast_vocab=a.fast_vocab or FAST_VOCAB)
+    elif a.fast_scale is not None or a.fast_vocab is not None:
+        raise Refused("--fast-scale / --fast-vocab set the FAST tokenizer, and this run uses bins",
+                      "--action-tokenizer fast with them")
     if a.arch != "ours":
         d["arch"] = a.arch          # in the hyper record: a resume with another --arch is refused
     if a.dtype != "float32":
@@ -300,7 +321,7 @@ class TrainData:
     train_idx: np.ndarray
     val_idx: np.ndarray
     instr_tok: InstructionTokenizer
-    action_tok: ActionTokenizer         # fitted on the training samples' actions
+    action_tok: ActionTokenizer | FastTokenizer   # fitted on the training samples' actions
     render: dict | None                 # how the camera frames were rendered, for the record
 
 
@@ -324,6 +345,10 @@ def load_data(a, s: Settings) -> TrainData:
     train_idx, val_idx = np.nonzero(~is_val)[0], np.nonzero(is_val)[0]
     action_tok = ActionTokenizer.fit(samples["actions"][train_idx].reshape(-1, samples["actions"].shape[-1]),
                                      binary_dims=s.suite.binary_action_dims)
+    if d.get("action_tokenizer") == "fast":         # the same normalisation, then DCT + BPE on the training chunks
+        action_tok = FastTokenizer.fit(samples["actions"][train_idx], scale=d["fast_scale"], vocab=d["fast_vocab"],
+                                       norm=action_tok)
+        print(f"FAST tokens: {action_tok.n_bpe} BPE tokens + end, max_tokens {action_tok.max_tokens}")
     return TrainData(samples, n_demos, val_demos, train_idx, val_idx, instr_tok, action_tok, render)
 
 
@@ -358,7 +383,7 @@ def build(a, s: Settings, data: TrainData) -> Run:
                            d["obs_keys"], d["chunk"], d["d_model"],
                            d["n_layers"], d["n_heads"], d["instr_len"], state_encoder=d.get("state_encoder", "chunk"),
                            arch=a.arch, image_encoder=d.get("image_encoder", "linear"), patch=d.get("patch", 8),
-                           attention="chunk" if d.get("objective") == "mask" else "causal")
+                           attention="chunk" if d.get("objective") == "mask" else "causal", action_tok=data.action_tok)
         if s.stage is not None:
             model = with_perception(model, s.stage, data.instr_tok)
     action_tok, init_record = data.action_tok, None
@@ -484,6 +509,8 @@ def record(a, s: Settings, data: TrainData, run: Run, partial: bool) -> dict:
             "hyper": s.hyper, "history": history,
             **({"init_from": run.init_record} if run.init_record else {}),
             **({"render": data.render} if data.render else {}),
+            **({"action_tokens": token_figures(run.action_tok, data.samples["actions"], data.train_idx,
+                                               data.val_idx)} if getattr(run.action_tok, "kind", "") == "fast" else {}),
             **({"partial": f"step {history[-1]['step'] if history else 0} of {s.config['steps']}"} if partial else {})}
 
 

@@ -32,15 +32,19 @@ def token_masks(tr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return correct, kept, earlier_wrong
 
 
-def fixed_counts(trajectory, passes) -> tuple[np.ndarray, np.ndarray]:
+def _lengths(traj: np.ndarray, lengths) -> np.ndarray:
+    return np.full(len(traj), traj.shape[-1]) if lengths is None else _np(lengths)
+
+
+def fixed_counts(trajectory, passes, lengths=None) -> tuple[np.ndarray, np.ndarray]:
     """(B, R+1, n) trajectory, (B,) passes -> (B,) fixed tokens and (B,) fixed by input; the final value is row
-    `passes`."""
+    `passes`. `lengths` (B,): count only positions before each (a variable-length chunk's tokens up to its end)."""
     traj, passes = _np(trajectory), _np(passes)
     same_row, by_input = np.zeros(len(traj), dtype=np.int64), np.zeros(len(traj), dtype=np.int64)
-    for b, (tr, p) in enumerate(zip(traj, passes)):
+    for b, (tr, p, n) in enumerate(zip(traj, passes, _lengths(traj, lengths))):
         if p == 0:
             continue
-        tr = tr[: p + 1]
+        tr = tr[: p + 1, :n]
         _, kept, earlier_wrong = token_masks(tr)
         t_reach = np.argmax(kept[1:], axis=0) + 1                      # first pass from which it stays final
         pos = np.arange(tr.shape[1])
@@ -54,19 +58,19 @@ def fixed_tokens(trajectory, passes, by_input: bool = False) -> np.ndarray:
     return fixed_counts(trajectory, passes)[int(by_input)]
 
 
-def correct_prefix(trajectory, passes) -> list[np.ndarray]:
-    """Per element, the length of the leading run equal to the final value after each row."""
+def correct_prefix(trajectory, passes, lengths=None) -> list[np.ndarray]:
+    """Per element, the length of the leading run equal to the final value after each row (within `lengths`)."""
     traj, passes = _np(trajectory), _np(passes)
     res = []
-    for tr, p in zip(traj, passes):
-        tr = tr[: p + 1]
+    for tr, p, n in zip(traj, passes, _lengths(traj, lengths)):
+        tr = tr[: p + 1, :n]
         correct = tr == tr[-1]
         res.append(np.where(correct.all(1), tr.shape[1], np.argmin(correct, axis=1)))
     return res
 
 
-def fast_forward(trajectory, passes) -> np.ndarray:
-    return np.array([int(np.maximum(np.diff(c) - 1, 0).sum()) for c in correct_prefix(trajectory, passes)])
+def fast_forward(trajectory, passes, lengths=None) -> np.ndarray:
+    return np.array([int(np.maximum(np.diff(c) - 1, 0).sum()) for c in correct_prefix(trajectory, passes, lengths)])
 
 
 def agreement(tokens, ref_tokens) -> np.ndarray:
@@ -81,11 +85,11 @@ def action_l1(actions, ref_actions) -> np.ndarray:
 
 def decode_metrics(result) -> dict[str, np.ndarray]:
     """Per batch element: iterations, fixed_tokens, fixed_by_input, fast_forward (zeros where no trajectory was
-    recorded)."""
+    recorded). A variable-length chunk's counts cover its tokens up to and including its end token."""
     passes = _np(result.forward_passes)
     if result.trajectory is None:
         zeros = np.zeros_like(passes)
         return {"iterations": passes, "fixed_tokens": zeros, "fixed_by_input": zeros, "fast_forward": zeros}
-    fixed, fixed_in = fixed_counts(result.trajectory, passes)
+    fixed, fixed_in = fixed_counts(result.trajectory, passes, result.lengths)
     return {"iterations": passes, "fixed_tokens": fixed, "fixed_by_input": fixed_in,
-            "fast_forward": fast_forward(result.trajectory, passes)}
+            "fast_forward": fast_forward(result.trajectory, passes, result.lengths)}

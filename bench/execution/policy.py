@@ -83,7 +83,7 @@ class TokenPolicy:
         # detokenizing as one table lookup: the tokenizer's decode is elementwise, so decoding every bin once gives
         # the same numbers as decoding each chunk
         self._centres = None
-        if model.vocab_size <= action_tok.n_bins and not hasattr(model, "to_bins"):
+        if model.vocab_size <= getattr(action_tok, "n_bins", 0) and not hasattr(model, "to_bins"):
             bins = np.arange(model.vocab_size)
             self._centres = action_tok.decode(np.repeat(bins[:, None], c.action_dim, 1))   # (V, action_dim)
             self._dims = np.arange(c.action_dim)
@@ -126,13 +126,15 @@ class TokenPolicy:
         bins, non_action = to_bins(tokens) if to_bins is not None else (tokens, None)
         return bins.cpu(), non_action
 
-    def _actions(self, tokens: torch.Tensor) -> tuple[np.ndarray, int | None]:
-        """(B, n) tokens -> ((B, chunk, action_dim) actions, non-action ids among the tokens or None)."""
+    def _actions(self, tokens: torch.Tensor) -> tuple[np.ndarray, int | None, object]:
+        """(B, n) tokens -> ((B, chunk, action_dim) actions, non-action ids among the tokens or None, what FAST could
+        not read (models.fast.Malformed) or None)."""
         bins, non_action = self._bins(tokens)
         if self._centres is None:
-            return tokens_to_actions(self.action_tok, bins, self.model.cfg.action_dim), non_action
+            actions, bad = tokens_to_actions(self.action_tok, bins, self.model.cfg.action_dim, malformed=True)
+            return actions, non_action, bad
         t = bins.numpy().reshape(bins.shape[0], -1, len(self._dims))
-        return self._centres[t, self._dims], non_action
+        return self._centres[t, self._dims], non_action, None
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return act_batch([self], [obs])[0]
@@ -224,7 +226,7 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
         res, prefill_s, decode_s = p0.decoder.run(
             p0.model, prefix, validate=False, previous=_previous(policies) if p0._wants_previous else None,
             carry=[p._carry for p in policies] if p0.decoder.carries else None, **opts)
-        actions, non_action = p0._actions(res.tokens)
+        actions, non_action, malformed = p0._actions(res.tokens)
     if p0.execute is not None:
         actions = actions[:, :p0.execute]
     sync(p0.device)
@@ -243,7 +245,8 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
         agree, l1 = agreement(res.tokens, ar.tokens), action_l1(actions, ar_actions)
     for i, p in enumerate(policies):
         p.last = {"latency_s": latency, "prefill_s": prefill_s, "decode_s": decode_s, "batch_size": B,
-                  "latency_share_s": latency / B, "tokens": int(res.tokens.shape[1]),
+                  "latency_share_s": latency / B,
+                  "tokens": int(res.tokens.shape[1] if res.lengths is None else res.lengths[i]),
                   "actions": int(actions.shape[1]), **{k: int(v[i]) for k, v in metrics.items()},
                   "converged": None if res.converged is None else bool(res.converged[i]),
                   "non_action": non_action if B == 1 or non_action is None else p0._bins(res.tokens[i:i + 1])[1],
@@ -251,6 +254,8 @@ def act_batch(policies: list[TokenPolicy], observations: list[dict]) -> list[np.
                   "trajectory": None if res.trajectory is None else res.trajectory[i].cpu().numpy()}
         if p0.check_ar:
             p.last["agreement_ar"], p.last["action_l1_ar"] = float(agree[i]), float(l1[i])
+        if malformed is not None:          # FAST output its decoder could not read as it is (models/fast.py)
+            p.last["no_end"], p.last["undecodable"] = int(malformed.no_end[i]), int(malformed.undecodable[i])
         if "reused" in p._carry:
             p.last["reused_tokens"] = p._carry["reused"]
         if res.extra:                      # the decoder's own records (speculative: accepted tokens, draft time)

@@ -23,7 +23,7 @@ from bench.execution.policy import warm_up
 
 DECODE_FIELDS = ("latency_s", "prefill_s", "decode_s", "tokens", "actions", "iterations", "fixed_tokens", "fixed_by_input", "fast_forward", "converged",
                  "agreement_ar", "action_l1_ar", "non_action", "batch_size", "latency_share_s",
-                 "reused_tokens", "token_ids", "forward_calls")
+                 "reused_tokens", "token_ids", "forward_calls", "no_end", "undecodable")
 # a call's record under a clock (bench.execution.latency), in its decode row
 CLOCK_FIELDS = ("delay_s", "delay_steps", "stale_dropped", "hold_steps", "superseded", "executed")
 
