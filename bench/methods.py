@@ -15,6 +15,8 @@ from decoders import REGISTRY, get_decoder
 from models.checkpoint import SHIPPED, checkpoint_path, shipped_path, suite_names
 
 DIFFUSION = "diffusion"      # the checkpoint name of a suite's discrete-diffusion policy
+# a suite's policies of FAST tokens (models/fast.py): the teacher, its CEED student, the student trained for one_forward
+FAST_TEACHER, FAST_STUDENT, FAST_FUSED = "fast_teacher", "fast_student", "fast_student_fused"
 ALIASES = {"consistency": ("jacobi", {}, "student"), "ceed": ("early_exit", {"sigma": 16}, "student")}
 
 
@@ -184,6 +186,8 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
         return ms
     if name == "frontier":
         return frontier_methods(suite, teacher or "teacher")
+    if name == "fast":
+        return fast_methods(suite, teacher or "teacher")
     if name == "table7":
         if not has_student(suite):
             raise FileNotFoundError(f"preset table7 needs the student of suite {suite!r}; valid: a suite that ships "
@@ -197,7 +201,32 @@ def preset(name: str, suite: str, teacher: str | None = None) -> list[Method]:
     raise KeyError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
 
 
-PRESETS = ("bench", "frontier", "table7")
+PRESETS = ("bench", "fast", "frontier", "table7")
+
+
+def fast_methods(suite: str, teacher: str) -> list[Method]:
+    """fast: the decoders on the bin teacher and its students beside the same decoders on the FAST teacher and its
+    student (the same episodes, paired): AR, Jacobi (from a random guess and from the previous chunk, exact),
+    speculative from the previous chunk (exact), early exit at sigma = 1 on the teacher (one pass without consistency
+    training), CEED at sigma 1, 2 and 3 on the student and one_forward at sigma 1 and 2 on the student trained for
+    its fused pass (the CEED student where the suite has none). bench.report.tokens writes the two side by side."""
+    if not has_student(suite, FAST_TEACHER):
+        raise FileNotFoundError(f"preset fast needs the FAST teacher of suite {suite!r} "
+                                f"({checkpoint_path(suite, FAST_TEACHER)}); valid: one trained with `python -m "
+                                f"training.train --suite {suite} --action-tokenizer fast --out "
+                                f"{checkpoint_path(suite, FAST_TEACHER)}`, or another preset")
+    ms = []
+    fast_fused = FAST_FUSED if has_student(suite, FAST_FUSED) else FAST_STUDENT
+    for t, student, fused in ((teacher, "student", "student_fused"), (FAST_TEACHER, FAST_STUDENT, fast_fused)):
+        ms += [make_method(suite, "ar", model=t), make_method(suite, "jacobi", model=t),
+               make_method(suite, "jacobi", {"init": "prev"}, t),
+               make_method(suite, "speculative", {"draft": "prev"}, t),
+               make_method(suite, "early_exit", {"sigma": 1}, t)]
+        if has_student(suite, student) and student_teacher(suite, student) == t:
+            ms += [make_method(suite, "ceed", {"sigma": s}, student) for s in (1, 2, 3)]
+        if has_student(suite, fused) and student_teacher(suite, fused) == t:
+            ms += [make_method(suite, "one_forward", {"sigma": s}, fused) for s in (1, 2)]
+    return ms
 
 
 def frontier_methods(suite: str, teacher: str) -> list[Method]:

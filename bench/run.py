@@ -22,8 +22,9 @@ from bench.execution.executors import EXECUTORS, WorkersLost, connect, execute, 
 from bench.execution.journal import Journal, hold_run_folder, is_disk_full
 from bench.execution.latency import ALIGNS, EXECUTIONS, load_profiles
 from bench.execution.worker import WARMUP_CALLS, CheckpointChanged
-from bench.methods import checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
+from bench.methods import PRESETS, checkpoint_path, make_method, parse_method, preset, shipped_checkpoints
 from bench.report.summary import write_summary
+from bench.report.tokens import write_tokens
 from bench.validate import (
     check_args,
     check_checkpoints_unchanged,
@@ -85,7 +86,7 @@ def parse_args(argv):
     ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="metaworld")
     ap.add_argument("--decoder", help="a decoder, consistency, ceed, expert or random (see --list; default ar)")
-    ap.add_argument("--preset", help="a list of methods instead of one decoder: bench | frontier | table7")
+    ap.add_argument("--preset", help="a list of methods instead of one decoder: " + " | ".join(PRESETS))
     ap.add_argument("--methods", nargs="+", metavar="METHOD",
                     help="explicit methods, as the tables label them: 'ar@teacher' 'early_exit(sigma=8)@student' "
                          "'jacobi@PATH' (quote the parentheses)")
@@ -262,6 +263,9 @@ def _run(a, argv, out: Path, suite, tasks, methods, checkpoints: dict, hashes: d
         return _stopped(*fault, len(journal.episodes))
     if status == "complete":
         print(write_summary(out, meta, with_plots=not a.no_plots))
+        tokens = write_tokens(out, meta)             # a run with FAST rows: both tokenizations side by side
+        if tokens is not None:
+            print(f"\n{tokens.read_text()}")
     return 0 if status == "complete" else 130
 
 

@@ -199,10 +199,20 @@ def _rows(mi, task_name, episode, seed, ep, decs, batch_envs):
     key = {"method": method.label, "task": task_name, "episode": episode}
     ep = {"suite": _W["suite"].name, **key, "seed": seed, "decoder": method.alias or method.decoder,
           "family": get_decoder(method.decoder).family if method.policy == "token" else method.policy,
-          "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts), **ep,
+          "sigma": _sigma(method), "model": method.model, "options": json.dumps(method.opts),
+          "action_tokens": _action_tokens(mi), **ep,
           "batch_envs": batch_envs, "decode_rows": len(decs), "worker_pid": os.getpid(),
           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     return ep, [{**key, **d} for d in decs]
+
+
+def _action_tokens(mi: int) -> str:
+    """The method's action tokens: bins (256 per dimension and step) or fast (models/fast.py); "-" for a policy of
+    no tokens (expert, random). Speedups divide by the AR row of the same tokens (bench.report.summary)."""
+    pol = _W["policies"].get(mi)
+    if pol is None or not hasattr(pol, "action_tok"):
+        return "-"
+    return getattr(pol.action_tok, "kind", "bins")
 
 
 def _crash_for_test(task_name: str, episode: int) -> None:

@@ -34,26 +34,32 @@ def ceiling_table(eps: pd.DataFrame, decs: pd.DataFrame, t: pd.DataFrame) -> pd.
     """One row per model with calibration data: the parts (ms), one pass (ms), AR measured and modelled (ms), ceiling."""
     if not all(c in eps for c in CALIB) or "decode_s" not in decs:
         return pd.DataFrame()
-    ref = t[t["reference"]] if "reference" in t else t.iloc[0:0]
-    ar_call = float(ref["tokens"].iloc[0] / ref["tok_s_mean"].iloc[0]) if len(ref) else math.nan
+    refs = t[t["reference"]] if "reference" in t else t.iloc[0:0]
     rows = []
     for model in dict.fromkeys(t["model"]):
         e = eps[(eps["model"] == model)].dropna(subset=list(CALIB))
         d = decs[decs["method"].isin(t.loc[t["model"] == model, "method"]) & (decs["tokens"] > 0)]
         if e.empty or d.empty:
             continue
+        # AR's call of the model's own action tokens (FAST AR for a FAST model), its mean chunk length
+        kind = t.loc[t["model"] == model, "action_tokens"].iloc[0] if "action_tokens" in t else None
+        ref = refs[refs["action_tokens"] == kind] if kind is not None and (refs["action_tokens"] == kind).any() \
+            else refs
+        tokens = ref["tokens_mean"] if "tokens_mean" in ref else ref["tokens"]
+        ar_call = float(tokens.iloc[0] / ref["tok_s_mean"].iloc[0]) if len(ref) else math.nan
         prefill, step, block = (float(e[c].median()) for c in CALIB)
         num = d[["latency_s", "prefill_s", "decode_s"]].apply(pd.to_numeric, errors="coerce")
         overhead = float((num["latency_s"] - num["prefill_s"] - num["decode_s"]).median())
-        n = int(d["tokens"].max())
+        n, n_mean = int(d["tokens"].max()), float(d["tokens"].mean())     # n_mean < n for variable-length chunks
         one_pass = prefill + block + overhead
+        ar_modelled = prefill + (n_mean - 1) * step + overhead
         rows.append({"model": model, "n": n, "prefill_ms": 1e3 * prefill, "step_ms": 1e3 * step,
                      "block_ms": 1e3 * block, "overhead_ms": 1e3 * overhead, "one_pass_ms": 1e3 * one_pass,
-                     "ar_call_ms": 1e3 * ar_call, "ar_modelled_ms": 1e3 * (prefill + (n - 1) * step + overhead),
+                     "ar_call_ms": 1e3 * ar_call, "ar_modelled_ms": 1e3 * ar_modelled,
                      "ceiling": ar_call / one_pass if ar_call == ar_call else math.nan,
                      # the same ratio with AR's time modelled from the same calibration: a cross-check that does
                      # not depend on when the AR row's calls ran (a loaded machine's speed drifts within a run)
-                     "ceiling_modelled": (prefill + (n - 1) * step + overhead) / one_pass,
+                     "ceiling_modelled": ar_modelled / one_pass,
                      "episodes_timed": len(e)})
     return pd.DataFrame(rows)
 

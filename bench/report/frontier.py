@@ -35,7 +35,9 @@ def _yerr(g: pd.DataFrame):
 def speed_axis(t: pd.DataFrame) -> tuple[str, str]:
     """(column, axis title): the speedup vs AR where the run has the AR row it divides by, else tok/s."""
     if "speedup" in t and t["speedup"].notna().any():
-        return "speedup", "speedup vs AR (tok/s, prefill included)"
+        kinds = set(t["action_tokens"]) - {"-"} if "action_tokens" in t else set()
+        return "speedup", ("speedup vs AR of the same action tokens (bins / FAST; tok/s, prefill included)"
+                           if len(kinds) > 1 else "speedup vs AR (tok/s, prefill included)")
     return "tok_s_mean", "tok/s mean (prefill included; the run has no AR row to divide by)"
 
 

@@ -78,6 +78,8 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame, order=None) -> pd.DataFr
         tok = dd["tok_s"][dd["tokens"] > 0]
         row = {"method": label, "decoder": e["decoder"].iloc[0], "sigma": e["sigma"].iloc[0],
                "model": e["model"].iloc[0], "calls": len(dd), "tokens": dd["tokens"].max(),
+               "tokens_mean": dd["tokens"][dd["tokens"] > 0].mean(),     # FAST chunks vary in length
+               "action_tokens": e["action_tokens"].iloc[0] if "action_tokens" in e else "bins",
                "tok_s_mean": tok.mean(), "tok_s_median": tok.median(), "tok_s_min": tok.min(), "tok_s_max": tok.max(),
                "tok_s_decode_mean": math.nan if e["decoder"].iloc[0] in NO_DECODE_ONLY
                else dd["tok_s_decode"][dd["tokens"] > 0].astype(float).mean(),
@@ -100,12 +102,21 @@ def method_table(eps: pd.DataFrame, decs: pd.DataFrame, order=None) -> pd.DataFr
             row["draft_ms"] = 1e3 * acc["draft_s"].median()
         rows.append(row)
     t = pd.DataFrame(rows)
-    base = t[(t["decoder"] == "ar") & (t["model"] == "teacher")]
-    if base.empty:                      # a run without the default teacher: its first AR row is the reference
-        base = t[t["decoder"] == "ar"].head(1)
-    t["speedup"] = t["tok_s_mean"] / (base["tok_s_mean"].iloc[0] if len(base) else np.nan)
-    t["speedup_decode"] = t["tok_s_decode_mean"] / (base["tok_s_decode_mean"].iloc[0] if len(base) else np.nan)
-    t["reference"] = t.index.isin(base.index)        # the AR row every speedup divides by
+    t["speedup"], t["speedup_decode"], t["reference"] = np.nan, np.nan, False
+    # the AR row a speedup divides by: the teacher's AR (else the run's first AR row) of the same action tokens, so a
+    # FAST row is compared with FAST AR, whose tokens are the same, and a bin row with bin AR
+    kinds = t["action_tokens"].where(t["action_tokens"] != "-")
+    for kind in kinds.dropna().unique() if kinds.notna().any() else [None]:
+        same = t if kind is None else t[kinds == kind]
+        ar = same[same["decoder"] == "ar"]
+        base = ar[ar["model"] == "teacher"]
+        if base.empty:                  # a run without the default teacher: its first AR row is the reference
+            base = ar.head(1)
+        rows_of = t.index if kind is None or kinds.nunique() == 1 else same.index
+        t.loc[rows_of, "speedup"] = t.loc[rows_of, "tok_s_mean"] / (base["tok_s_mean"].iloc[0] if len(base) else np.nan)
+        t.loc[rows_of, "speedup_decode"] = t.loc[rows_of, "tok_s_decode_mean"] / (
+            base["tok_s_decode_mean"].iloc[0] if len(base) else np.nan)
+        t.loc[base.index, "reference"] = True        # the AR row(s) the speedups divide by
     return t
 
 

@@ -74,6 +74,7 @@ def matrix() -> list[Command]:
     cmds += [Command(alias, (*MW, "--decoder", alias), frozenset(SIGMA)) for alias in ("consistency", "ceed")]
     cmds += [Command(policy, (*MW, "--decoder", policy)) for policy in ("expert", "random")]
     cmds += [Command(f"preset {p}", (*MW, "--preset", p), frozenset(SIGMA)) for p in ("bench", "frontier", "table7")]
+    cmds.append(Command("preset fast --check-ar", (*MW, "--preset", "fast", "--check-ar"), frozenset(SIGMA)))
     # `make bench SUITE=libero_long`, cut to one task and one episode
     cmds.append(Command("make bench SUITE=libero_long", ("--suite", "libero_long", "--preset", "bench", "--episodes",
                                                          "1", "--workers", "0", "--tasks", LL_TASK), frozenset(SIGMA)))
@@ -161,6 +162,28 @@ def test_tables_keep_the_run_order_with_ar_first_and_bench_holds_the_headline_ro
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[6] == "" and cells[7] == "" and cells[5].endswith("x"), cells
         assert (out / "table7.md").is_file()                # the student_fused row is no third model for Table 7
+
+
+@pytest.mark.slow
+def test_preset_fast_puts_both_tokenizations_side_by_side_each_against_its_own_ar(runs):
+    proc, out = runs(by_id("preset fast --check-ar"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = pd.read_csv(out / "summary.csv").set_index("method")
+    assert set(summary["action_tokens"]) == {"bins", "fast"}
+    # every speedup divides by AR of its own tokens: each AR row is 1.00x and is a reference
+    assert summary.loc[["ar@teacher", "ar@fast_teacher"], "speedup"].eq(1.0).all()
+    assert summary.loc[["ar@teacher", "ar@fast_teacher"], "reference"].all()
+    # the exact decoders of FAST tokens agree with FAST AR on every call, the end token included
+    exact = ["jacobi@fast_teacher", "jacobi(init=prev)@fast_teacher", "speculative(draft=prev)@fast_teacher"]
+    assert summary.loc[exact, "agreement_ar"].eq(1.0).all(), summary["agreement_ar"]
+    tokens = pd.read_csv(out / "tokens.csv").set_index("method")
+    fast = tokens[tokens["action_tokens"] == "fast"]
+    assert (fast["tokens_mean"] < 16).all() and (tokens.loc["ar@teacher", "tokens_mean"] == 16)
+    assert fast["no_end"].between(0, 1).all() and fast["undecodable"].between(0, 1).all()
+    assert "| ar@fast_teacher | fast |" in (out / "tokens.md").read_text()
+    decs = pd.read_parquet(out / "decodes.parquet")
+    ar_fast = decs[decs["method"] == "ar@fast_teacher"]
+    assert (ar_fast["iterations"] == ar_fast["tokens"] - 1).all()      # AR stops at its end token
 
 
 @pytest.mark.slow
