@@ -62,6 +62,7 @@ def shipped_checkpoints() -> list[tuple[str, str, str]]:
             words.append(f"behaviour cloning on {'+'.join(hyper.get('obs_keys', ['?']))}, {hyper.get('steps')} steps, "
                          f"{rec.get('n_demos')} demonstrations"
                          + (f", a transformers {hyper['arch']} LM" if hyper.get("arch") else "")
+                         + (", FAST action tokens" if hyper.get("action_tokenizer") == "fast" else "")
                          + (f", its objects read from pixels by {Path(hyper['perceive']).name}"
                             if hyper.get("perceive") else ""))
         elif kind == "composed":            # models.compose (python -m training.perception compose)

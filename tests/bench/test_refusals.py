@@ -112,7 +112,8 @@ RUN_CASES = [
     ("other suite's checkpoint", [*RUN, "--model", "{libero_teacher}"],
      "trained for suite 'libero_long', not 'metaworld' — valid: a checkpoint of suite 'metaworld'"),
     ("jacobi@nosuchmodel", [*RUN, "--methods", "jacobi@nosuchmodel"],
-     "model 'nosuchmodel' is neither a checkpoint shipped for suite 'metaworld' nor a folder — valid: diffusion, student,"),
+     "model 'nosuchmodel' is neither a checkpoint shipped for suite 'metaworld' nor a folder — valid: diffusion, "
+     "fast_student, fast_student_fused, fast_teacher, student,"),
     ("fastv k beyond the model's layers", [*RUN, "--decoder", "fastv", "--model", "{tiny}", "--fastv-k", "2"],
      "option k=2 is invalid — valid: an integer layer 1..n_layers-1 (layers >= k see pruned tokens); its model "),
     ("fastv k beyond the teacher's layers", [*RUN, "--decoder", "fastv", "--fastv-k", "9"], "has 4 layers"),
@@ -128,7 +129,7 @@ RUN_CASES = [
     ("unknown decoder", [*RUN, "--decoder", "beam"], "unknown decoder 'beam' — valid: ar, block_diffusion, ceed, consistency"),
     ("unknown suite", [*RUN, "--suite", "atari"], "unknown suite 'atari' — valid: metaworld, libero_long"),
     ("unknown task", [*RUN, "--tasks", "fly"], "unknown task 'fly' in suite 'metaworld' — valid: reach, push"),
-    ("unknown preset", [*RUN, "--preset", "nope"], "unknown preset 'nope' — valid: bench, frontier, table7"),
+    ("unknown preset", [*RUN, "--preset", "nope"], "unknown preset 'nope' — valid: bench, fast, frontier, table7"),
     ("sigma 0", [*RUN, "--decoder", "early_exit", "--sigma", "0"], "option sigma=0 is invalid — valid: a positive"),
     ("fastv ratio 1", [*RUN, "--decoder", "fastv", "--fastv-ratio", "1"], "ratio=1.0 is invalid — valid: a float in"),
     ("bad --init", [*RUN, "--decoder", "jacobi", "--init", "ones"], "init='ones' is invalid — valid: one of random"),
