@@ -9,7 +9,7 @@ MODEL   ?=
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test bench reference bench-decoders bench-regress baseline clean
+.PHONY: setup test bench reference bench-decoders bench-regress baseline gpu-check clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -56,3 +56,9 @@ baseline: setup
 
 clean:
 	rm -rf runs .pytest_cache
+
+# issue 48's one-command GPU check (experiments/gpu_check.sh): CUDA exactness, bench.micro at 1 B and the OpenVLA shape in
+# bfloat16, the one-pass ceiling and sigma = 1 / fused speedups, into runs/gpu_check_cuda/. DEVICE=cpu: its dry run.
+gpu-check: setup
+	PYTHON=$(BIN)/python bash experiments/gpu_check.sh --device $(or $(DEVICE),cuda)
+

@@ -206,47 +206,30 @@ PRESETS = ("bench", "fast", "frontier", "table7")
 
 
 def fast_methods(suite: str, teacher: str) -> list[Method]:
-    """fast: the decoders on the bin teacher and its students beside the same decoders on the FAST teacher and its
-    student (the same episodes, paired): AR, Jacobi (from a random guess and from the previous chunk, exact),
-    speculative from the previous chunk (exact), early exit at sigma = 1 on the teacher (one pass without consistency
-    training), CEED at sigma 1, 2 and 3 on the student and one_forward at sigma 1 and 2 on the student trained for
-    its fused pass (the CEED student where the suite has none). bench.report.tokens writes the two side by side."""
+    """fast: the decoders on FAST tokens beside the headline decoders on bins (the same episodes, paired). Bins: AR,
+    Jacobi and speculative decoding from the previous chunk (the best exact decoders), CEED at sigma 1 and one_forward
+    at sigma 1 on the student trained for its fused pass. FAST: AR; Jacobi from a random guess and from the previous
+    chunk and speculative from the previous chunk (exact); early exit at sigma 1 on the teacher (one pass without
+    consistency training); CEED at sigma 1, 2, 3 on the student; one_forward at sigma 1 and 2 on the student trained
+    for its fused pass (the CEED student where the suite has none). bench.report.tokens sets them side by side."""
     if not has_student(suite, FAST_TEACHER):
         raise FileNotFoundError(f"preset fast needs the FAST teacher of suite {suite!r} "
                                 f"({checkpoint_path(suite, FAST_TEACHER)}); valid: one trained with `python -m "
                                 f"training.train --suite {suite} --action-tokenizer fast --out "
                                 f"{checkpoint_path(suite, FAST_TEACHER)}`, or another preset")
-    ms = []
-    fast_fused = FAST_FUSED if has_student(suite, FAST_FUSED) else FAST_STUDENT
-    for t, student, fused in ((teacher, "student", "student_fused"), (FAST_TEACHER, FAST_STUDENT, fast_fused)):
-        ms += [make_method(suite, "ar", model=t), make_method(suite, "jacobi", model=t),
-               make_method(suite, "jacobi", {"init": "prev"}, t),
-               make_method(suite, "speculative", {"draft": "prev"}, t),
-               make_method(suite, "early_exit", {"sigma": 1}, t)]
-        if has_student(suite, student) and student_teacher(suite, student) == t:
-            ms += [make_method(suite, "ceed", {"sigma": s}, student) for s in (1, 2, 3)]
-        if has_student(suite, fused) and student_teacher(suite, fused) == t:
-            ms += [make_method(suite, "one_forward", {"sigma": s}, fused) for s in (1, 2)]
-    return ms
-
-
-def frontier_methods(suite: str, teacher: str) -> list[Method]:
-    """frontier: every decoder family beside AR on the same episodes, each at 1, 2 and 4 forward calls per chunk
-    where it can be (bench.report.calls counts them), and the exact decoders at their best: AR; Jacobi and
-    speculative decoding from the previous chunk (exact); speculative with the CEED student drafting; CEED at sigma
-    1 and 3 (2 and 4 calls); one_forward on the fused student at sigma 1, 2, 4 (1, 2, 4 calls); and the discrete-
-    diffusion policy: parallel (1 call), mask_predict at 2 and 4 steps, block_diffusion over blocks of 2 time steps
-    in one call each (2 calls) and of 1 step (4 calls). A family whose checkpoint the suite lacks is left out."""
     ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", {"init": "prev"}, teacher),
           make_method(suite, "speculative", {"draft": "prev"}, teacher)]
-    if has_student(suite) and teacher == student_teacher(suite):
-        ms += [make_method(suite, "speculative", {"draft": "student"}, teacher),
-               make_method(suite, "ceed", {"sigma": 1}), make_method(suite, "ceed", {"sigma": 3})]
-    if has_student(suite, "student_fused") and teacher == student_teacher(suite, "student_fused"):
-        ms += [make_method(suite, "one_forward", {"sigma": s}, "student_fused") for s in (1, 2, 4)]
-    if has_student(suite, DIFFUSION):
-        ms += [make_method(suite, "parallel", model=DIFFUSION),
-               *[make_method(suite, "mask_predict", {"steps": k}, DIFFUSION) for k in (2, 4)],
-               make_method(suite, "block_diffusion", {"block": 2, "steps": 1}, DIFFUSION),
-               make_method(suite, "block_diffusion", {"block": 1, "steps": 1}, DIFFUSION)]
+    if has_student(suite) and student_teacher(suite) == teacher:
+        ms.append(make_method(suite, "ceed", {"sigma": 1}))
+    if has_student(suite, "student_fused") and student_teacher(suite, "student_fused") == teacher:
+        ms.append(make_method(suite, "one_forward", {"sigma": 1}, "student_fused"))
+    t = FAST_TEACHER
+    ms += [make_method(suite, "ar", model=t), make_method(suite, "jacobi", model=t),
+           make_method(suite, "jacobi", {"init": "prev"}, t), make_method(suite, "speculative", {"draft": "prev"}, t),
+           make_method(suite, "early_exit", {"sigma": 1}, t)]
+    if has_student(suite, FAST_STUDENT) and student_teacher(suite, FAST_STUDENT) == t:
+        ms += [make_method(suite, "ceed", {"sigma": s}, FAST_STUDENT) for s in (1, 2, 3)]
+    fused = FAST_FUSED if has_student(suite, FAST_FUSED) else FAST_STUDENT
+    if has_student(suite, fused) and student_teacher(suite, fused) == t:
+        ms += [make_method(suite, "one_forward", {"sigma": s}, fused) for s in (1, 2)]
     return ms

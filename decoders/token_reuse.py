@@ -13,7 +13,10 @@ the same prefix, success). A batch reuses the tokens unchanged in every row. The
 while the instruction stays the same (a new one, or the first call of an episode, runs the full prefill).
 
 Optional model capabilities it needs: `cameras` (observation key -> prefix positions), `patch`, `prefill_reuse`, and
-`stack` when a batch holds several episodes.
+`stack` when a batch holds several episodes. A VLM (models/hf_vlm.py) adds two facts: `global_cameras` (its vision
+transformer attends over the whole frame, so every camera token's input changes with any patch: the exact mode then
+recomputes the whole camera when one patch changed) and `fixed_prefix` (the prefix positions that depend on the
+instruction alone, reused like it: the text tokens that open its image block; default the instruction's).
 """
 from __future__ import annotations
 
@@ -52,12 +55,14 @@ def prefill_token_reuse(model, prefix, threshold: float = 0.0, exact: bool = Fal
         logits, cache = model.prefill(prefix)
         refs, reused = {k: prefix[k].clone() for k in cams}, 0
     else:
-        keep = torch.zeros(P, dtype=torch.bool)
-        keep[:model.cfg.instr_len] = True
+        keep, fixed = torch.zeros(P, dtype=torch.bool), getattr(model, "fixed_prefix", model.cfg.instr_len)
+        keep[:fixed] = True
         refs, changed = {}, {}
         for key, pos in cams.items():
             old = torch.cat([c["frames"][key] for c in carry])
             changed[key] = (patch_change(prefix[key], old, model.patch) > threshold).any(0).cpu()
+            if exact and getattr(model, "global_cameras", False):
+                changed[key] |= changed[key].any()       # any changed patch reaches every token of its camera
             keep[pos] = ~changed[key]
             refs[key] = old
         if exact:                                            # only what precedes the first recomputed position
@@ -66,7 +71,7 @@ def prefill_token_reuse(model, prefix, threshold: float = 0.0, exact: bool = Fal
             refs[key] = _renew(refs[key], prefix[key], ~keep[pos].to(refs[key].device), model.patch)
         reference = carry[0]["cache"] if B == 1 else model.stack([c["cache"] for c in carry])
         logits, cache = model.prefill_reuse(prefix, reference, torch.nonzero(~keep).flatten())
-        reused = int(keep[model.cfg.instr_len:].sum())
+        reused = int(keep[fixed:].sum())
     for i, c in enumerate(carry):
         c.update(cache=cache if B == 1 else model.select(cache, torch.tensor([i], device=logits.device)),
                  frames={k: v[i:i + 1] for k, v in refs.items()}, instruction=prefix["instruction"][i:i + 1],

@@ -607,12 +607,18 @@ def random_hf_model(family: str = "llama", size: str = "tiny", seed: int = 0, dt
     cfg = HFConfig(**{**base, **SIZES[size], "family": family, "attn": attn, **overrides})
     model = HFTokenModel(cfg, seed=seed)
     if weight_std is not None:
-        g = torch.Generator().manual_seed(seed + 2)
-        with torch.no_grad():
-            for p in model.parameters():
-                if p.dim() > 1:
-                    p.copy_(torch.randn(p.shape, generator=g) * weight_std)
+        redraw_weights(model, weight_std, seed + 2)
     return model.to(dtype).eval()
+
+
+@torch.no_grad()
+def redraw_weights(module: nn.Module, std: float, seed: int) -> None:
+    """Every matrix (and conv kernel) of `module` drawn again from N(0, std^2) by a generator seeded with `seed`; norms
+    and biases keep their values. Shared by the random HF models here and in models/hf_vlm.py."""
+    g = torch.Generator().manual_seed(seed)
+    for p in module.parameters():
+        if p.dim() > 1:
+            p.copy_(torch.randn(p.shape, generator=g) * std)
 
 
 HF_FORMAT = "vla-decode-bench/hf-checkpoint/v1"

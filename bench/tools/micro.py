@@ -1,13 +1,19 @@
-"""Decoder micro-benchmark: python -m bench.tools.micro [--checkpoint PATH | --size 3m | --hf llama --size 1b] [--chunk 4]
+"""Decoder micro-benchmark: python -m bench.tools.micro [--checkpoint PATH | --size 3m | --hf llama --size 1b |
+--hf-vlm llava --size openvla] [--chunk 4]
 
 `--hf FAMILY` benchmarks a `transformers` LM of that family with random weights (models/hf.py sizes: tiny, small,
-100m, 1b), `--device cuda --dtype bfloat16` on a GPU (every timing is synchronised).
+100m, 1b); `--hf-vlm FAMILY` a `transformers` vision-language model (models/hf_vlm.py: llava, paligemma, qwen2_vl,
+qwen2_5_vl, smolvlm, idefics3; sizes tiny, 1b, and openvla, OpenVLA-7B's shape, llava on a GPU only), whose prefix is
+the instruction, the family's image block from a random camera frame and a separator; every call then includes the
+image processor and the vision tower. `--device cuda --dtype bfloat16` on a GPU (every timing is synchronised).
 
 For one model and a fixed set of prefixes it prints, per decoder, forward passes per chunk, tokens/s (median, min,
 max over calls after explicit warm-up; no call dropped) and speedup vs AR; the cost t_T of a T-token block forward
 on the prefix cache relative to a 1-token forward, T = 1..n, and the ideal speedup of a decoder that needs one block
-pass, (n-1)·t_1 / t_(n-1); the cost of each AR step (does the cache work?); and the share of decode time spent
-outside the model's forward calls (the decode loop's own overhead).
+pass, (n-1)·t_1 / t_(n-1); the cost of each AR step (does the cache work?); the share of decode time spent
+outside the model's forward calls (the decode loop's own overhead); and, on a model with camera tokens, what its
+prefill is made of and what token reuse's prefills cost (after an unchanged frame, and in the exact mode after a
+changed one).
 """
 from __future__ import annotations
 
@@ -22,12 +28,13 @@ import numpy as np
 import torch
 
 from bench.validate import check_micro
-from common.cli import Parser, command, int_at_least, number_in, refusing
+from common.cli import Parser, Refused, command, int_at_least, number_in, refusing
 from common.provenance import environment, footer
 from decoders import get_decoder
 from models.checkpoint import load_checkpoint
 from models.device import add_device_args, check_device, sync
 from models.hf import random_hf_model
+from models.hf_vlm import random_vlm_model
 from models.synthetic import random_model, random_prefix
 
 
@@ -97,6 +104,46 @@ def ar_step_costs(model, prefix, n: int, repeats: int) -> list[float]:
     return [st.median(p) for p in per]
 
 
+def _median_s(fn, repeats: int, dev) -> float:
+    ts = []
+    for _ in range(repeats + 2):               # 2 warm-up calls, not timed
+        sync(dev)
+        t = time.perf_counter()
+        fn()
+        sync(dev)
+        ts.append(time.perf_counter() - t)
+    return st.median(ts[2:])
+
+
+def prefix_costs(model, prefix, repeats: int) -> dict | None:
+    """Median seconds of what a prefill is made of, on a model with camera tokens and prefill_reuse (token reuse):
+    the prefix embeddings alone (a VLM: image processor + vision tower), the full prefill, and the prefills token
+    reuse makes after an unchanged frame (only the positions after the camera through the LM) and in its exact mode
+    after a changed one (every position after the instruction and the block's opening tokens). None elsewhere."""
+    try:
+        cams = getattr(model, "cameras", None)
+    except ValueError:                         # a model that refuses token reuse (PaliGemma's bidirectional prefix)
+        return None
+    if not cams or not hasattr(model, "prefill_reuse"):
+        return None
+    dev, P = prefix["instruction"].device, model.cfg.prefix_len
+    fixed = getattr(model, "fixed_prefix", model.cfg.instr_len)
+    keep = torch.zeros(P, dtype=torch.bool)
+    keep[:fixed] = True
+    for pos in cams.values():
+        keep[pos] = True
+    _, ref = model.prefill(prefix)
+    with torch.no_grad():
+        out = {"embed_s": _median_s(lambda: model.embed_prefix(prefix), repeats, dev),
+               "prefill_s": _median_s(lambda: model.prefill(prefix), repeats, dev)}
+        for name, rows in (("reuse_unchanged_s", torch.nonzero(~keep).flatten()),
+                           ("reuse_changed_exact_s", torch.arange(fixed, P))):
+            out[name] = _median_s(lambda rows=rows: model.prefill_reuse(prefix, ref, rows), repeats, dev)
+            out[name.replace("_s", "_rows")] = len(rows)
+    out["prefix_len"] = P
+    return out
+
+
 def run_methods(model, prefixes, methods, warmup: int, repeats: int):
     n = model.tokens_per_chunk
     rows, ar_tokens = [], None
@@ -106,9 +153,11 @@ def run_methods(model, prefixes, methods, warmup: int, repeats: int):
         for w in range(warmup):
             dec.run(model, prefixes[w % len(prefixes)], **opts)
         lat, passes, fwd_share, toks = [], [], [], []
+        dev = prefixes[0]["instruction"].device
         for _ in range(repeats):
             for i, pre in enumerate(prefixes):
                 model.forward_s = 0.0
+                sync(dev)                          # nothing queued from the last call runs on this one's clock
                 t = time.perf_counter()
                 res, pre_s, dec_s = dec.run(model, pre, **({"seed": i} if dec.iterative else {}), **opts)
                 lat.append(time.perf_counter() - t)
@@ -132,14 +181,14 @@ def run_methods(model, prefixes, methods, warmup: int, repeats: int):
     return rows
 
 
-def format_report(rows, blocks, steps, n, info) -> str:
+def format_report(rows, blocks, steps, n, info, costs: dict | None = None) -> str:
     t1 = blocks[0]
     ideal = (n - 1) * t1 / blocks[n - 2]
     lines = ["| method | passes/chunk (mean, max) | tok/s median | min | max | speedup vs ar | agreement ar | "
              "loop overhead |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['method']} | {r['passes_mean']:.2f}, {r['passes_max']:.0f} | {r['tok_s_median']:.0f} | "
-                     f"{r['tok_s_min']:.0f} | {r['tok_s_max']:.0f} | {r['speedup']:.2f}x | "
+        lines.append(f"| {r['method']} | {r['passes_mean']:.2f}, {r['passes_max']:.0f} | {_rate(r['tok_s_median'])} | "
+                     f"{_rate(r['tok_s_min'])} | {_rate(r['tok_s_max'])} | {r['speedup']:.2f}x | "
                      f"{r.get('agreement_ar', float('nan')):.3f} | {100 * r['loop_overhead']:.1f}% |")
     lines += ["", "Block forward cost on the prefix cache, t_T / t_1 (t_1 = %.3f ms):" % (1e3 * t1), "",
               "| T | " + " | ".join(str(T) for T in range(1, n + 1)) + " |",
@@ -148,7 +197,7 @@ def format_report(rows, blocks, steps, n, info) -> str:
               f"Ideal speedup of a one-pass decoder, (n-1)*t_1/t_(n-1): {ideal:.2f}x (n = {n}).",
               f"AR step cost: first {1e3 * steps[0]:.3f} ms, last (step {n - 1}) {1e3 * steps[-1]:.3f} ms, "
               f"ratio {steps[-1] / steps[0]:.2f} (a working cache keeps this near 1; without one, step i re-runs "
-              "the whole prefix).", "",
+              "the whole prefix).", "", *_cost_lines(costs),
               "tokens/s = batch x n action tokens / wall time of prefill + decode, median/min/max over all timed "
               "calls after explicit warm-up (none dropped); passes = forward passes after prefill (AR n-1, the first "
               "token comes from the prefill logits; Jacobi includes the confirming pass); loop overhead = share of "
@@ -156,14 +205,34 @@ def format_report(rows, blocks, steps, n, info) -> str:
     return "\n".join(lines)
 
 
+def _rate(x: float) -> str:
+    """tok/s to the unit from 100 (as before), with decimals below (a 1 B model on a CPU: 2.16, not 2)."""
+    return f"{x:.0f}" if x >= 100 else f"{x:.1f}" if x >= 10 else f"{x:.2f}"
+
+
+def _cost_lines(c: dict | None) -> list[str]:
+    if c is None:
+        return []
+    ms = {k: f"{1e3 * v:.2f} ms" for k, v in c.items() if k.endswith("_s")}
+    return [f"Prefill of {c['prefix_len']} positions: {ms['prefill_s']}, of which the prefix embeddings (a VLM: image "
+            f"processor + vision tower) {ms['embed_s']}. Token reuse's prefill (prefill_reuse) after an unchanged "
+            "frame "
+            f"({c['reuse_unchanged_rows']} positions through the LM): {ms['reuse_unchanged_s']} "
+            f"(speedup {c['prefill_s'] / c['reuse_unchanged_s']:.2f}x); in the exact mode after a changed frame "
+            f"({c['reuse_changed_exact_rows']} positions): {ms['reuse_changed_exact_s']} "
+            f"(speedup {c['prefill_s'] / c['reuse_changed_exact_s']:.2f}x).", ""]
+
+
 @command
 def main(argv=None):
     ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", help="a checkpoint folder; default: random weights of --size")
-    ap.add_argument("--size", default="3m")
+    ap.add_argument("--size", help="model size (default 3m; with --hf / --hf-vlm, tiny)")
     ap.add_argument("--hf", metavar="FAMILY", help="a `transformers` LM of this family (llama, qwen2, gpt2) with "
                                                     "random weights of --size (tiny, small, 100m, 1b)")
-    ap.add_argument("--attn", default="sdpa", help="--hf attention: sdpa | eager (eager: FastV can run)")
+    ap.add_argument("--hf-vlm", metavar="FAMILY", help="a `transformers` VLM of this family (llava, paligemma, "
+                    "qwen2_vl, qwen2_5_vl, smolvlm, idefics3) with random weights of --size (tiny, 1b, openvla)")
+    ap.add_argument("--attn", default="sdpa", help="--hf / --hf-vlm attention: sdpa | eager (eager: FastV can run)")
     ap.add_argument("--perception-tokens", type=int_at_least(1), default=8,
                     help="--hf: perception tokens in the prefix (OpenVLA's shape: 256 image patches)")
     ap.add_argument("--block-repeats", type=int_at_least(1), default=30, help="timed repeats of each block / AR-step cost")
@@ -181,10 +250,14 @@ def main(argv=None):
     add_device_args(ap)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    given = [f for f, v in (("--checkpoint", a.checkpoint), ("--hf", a.hf), ("--hf-vlm", a.hf_vlm)) if v]
+    if len(given) > 1:
+        raise Refused(f"{' and '.join(given)} name two models", "one of --checkpoint, --hf, --hf-vlm")
+    a.size = a.size or ("tiny" if a.hf or a.hf_vlm else "3m")
     with refusing():
         device, dtype = check_device(a.device, a.dtype)
     with refusing("--checkpoint: " if a.checkpoint else "--size: "):
-        model = _model(a).to(device, dtype).eval()
+        model = _model(a, device, dtype).to(device, dtype).eval()
     methods = [parse_method(s) for s in _split_methods(a.methods or _default_methods(model))]
     check_micro(model, methods, a.out)             # before any timing: a bad method fails now, not after the others
     with refusing():
@@ -195,7 +268,8 @@ def main(argv=None):
                 for i in range(a.prefixes)]
     n = model.tokens_per_chunk
     info = environment(device=a.device)
-    label = a.checkpoint or (f"hf {a.hf} {a.size} ({a.attn})" if a.hf else a.size)
+    label = a.checkpoint or (f"hf {a.hf} {a.size} ({a.attn})" if a.hf else
+                             f"hf-vlm {a.hf_vlm} {a.size} ({a.attn}, random weights)" if a.hf_vlm else a.size)
     print(f"model: {label} ({model.n_params() / 1e6:.2f} M parameters), n = {n}, batch {a.batch}, prefix "
           f"{model.cfg.prefix_len} tokens, {a.prefixes} prefixes x {a.repeats} repeats, warm-up {a.warmup}; "
           f"{info['device']}, {a.dtype}, torch threads {torch.get_num_threads()}")
@@ -203,7 +277,8 @@ def main(argv=None):
     rows = run_methods(timed, prefixes, methods, a.warmup, a.repeats)
     blocks = block_costs(model, prefixes[0], n, repeats=a.block_repeats)
     steps = ar_step_costs(model, prefixes[0], n, repeats=a.block_repeats)
-    report = format_report(rows, blocks, steps, n, info)
+    costs = prefix_costs(model, prefixes[0], repeats=a.block_repeats)
+    report = format_report(rows, blocks, steps, n, info, costs)
     print(report)
     if a.out:
         out = Path(a.out)
@@ -211,13 +286,17 @@ def main(argv=None):
         (out / "micro.md").write_text(report + "\n")
         (out / "micro.json").write_text(json.dumps({"config": vars(a), "n": n, "params": model.n_params(),
                                                     "methods": rows, "block_costs_s": blocks,
-                                                    "ar_step_costs_s": steps, "environment": info}, indent=2))
+                                                    "ar_step_costs_s": steps, "prefix_costs": costs,
+                                                    "environment": info}, indent=2))
     return 0
 
 
-def _model(a):
+def _model(a, device, dtype):
     if a.checkpoint:
         return load_checkpoint(a.checkpoint, attn=a.attn if a.attn != "sdpa" else None)[0]
+    if a.hf_vlm:                                   # built on the device in its dtype: a 7 B model skips CPU memory
+        return random_vlm_model(a.hf_vlm, a.size, attn=a.attn, chunk=a.chunk, action_dim=a.action_dim,
+                                device=device, dtype=dtype)
     if a.hf:
         return random_hf_model(a.hf, a.size, attn=a.attn, weight_std=None, chunk=a.chunk, action_dim=a.action_dim,
                                state_tokens=a.perception_tokens)
