@@ -15,8 +15,11 @@ EXACT = [("jacobi", {}), ("jacobi", {"init": "zeros"}), ("jacobi", {"init": "pre
          ("early_exit", {"sigma": N + 1}), ("one_forward", {"sigma": N + 1}),
          ("speculative", {"draft": "prev"}), ("speculative", {"draft": "prev", "then": "draft"}),
          ("fastv", {"ratio": 0.0, "k": 1}), ("token_reuse", {"exact": True})]
+# the end-logit biases that spread each size's end token over the chunk: from mostly early to mostly none (measured:
+# lengths 1..12 all occur, about a fifth of the chunks with no end token within the maximum)
+BIASES = {"tiny": (2.0, 3.0, 4.0), "small": (6.0, 7.5, 9.0)}
 # (size, end-logit bias, batch, seed): 2 sizes x 3 biases x (batch 1 x 12 + batch 8 x 4) = 264 prefixes
-CASES = [(size, bias, batch, seed) for size in ("tiny", "small") for bias in (0.0, 1.5, 3.0)
+CASES = [(size, bias, batch, seed) for size, biases in BIASES.items() for bias in biases
          for batch, seeds in ((1, range(12)), (8, range(100, 104))) for seed in seeds]
 
 
@@ -31,7 +34,7 @@ def fast_model(size: str, bias: float, **cfg):
 
 @pytest.fixture(scope="module")
 def models():
-    return {(s, b): fast_model(s, b) for s in ("tiny", "small") for b in (0.0, 1.5, 3.0)}
+    return {(s, b): fast_model(s, b) for s, biases in BIASES.items() for b in biases}
 
 
 def test_case_count():
@@ -50,8 +53,9 @@ def test_ar_stops_at_the_end_token_and_counts_the_passes_it_needed(models):
         after = torch.arange(N)[None] >= res.lengths[:, None]
         assert (res.tokens[after] == END).all()                      # padding after the end token is the end token
         lengths += res.lengths.tolist()
-    # the cases hold ends at the first token, in the middle, and chunks with no end within the maximum
-    assert min(lengths) == 1 and max(lengths) == N and len(set(lengths)) >= 8
+    # the cases hold ends at the first token, at every place in the middle, and chunks with no end within the maximum
+    assert set(lengths) == set(range(1, N + 1))
+    assert 0.1 < sum(n == N for n in lengths) / len(lengths) < 0.5
 
 
 @pytest.mark.parametrize("name,opts", EXACT, ids=[f"{n}{o}" for n, o in EXACT])
@@ -73,7 +77,7 @@ def test_exact_decoders_equal_ar_up_to_and_including_the_end_token(models, name,
 def test_iterative_decoders_stop_once_stable_up_to_the_end_token(models):
     """Jacobi needs no more passes than the chunk's length (plus the confirming one), not the maximum: the padding
     after the end token never has to settle."""
-    m = models[("tiny", 3.0)]
+    m = models[("tiny", 4.0)]
     pre = random_prefix(m.cfg, 8, 7)
     ar, _, _ = get_decoder("ar").run(m, pre)
     res, _, _ = get_decoder("jacobi").run(m, pre)
@@ -82,7 +86,7 @@ def test_iterative_decoders_stop_once_stable_up_to_the_end_token(models):
 
 
 def test_each_batch_row_decodes_as_alone(models):
-    m = models[("small", 1.5)]
+    m = models[("small", 7.5)]
     pre = random_prefix(m.cfg, 8, 11)
     for name, opts in EXACT[:8]:
         dec = get_decoder(name)
@@ -109,7 +113,7 @@ def test_finish_and_stable():
 def test_approximate_decoders_return_finished_chunks(models):
     """early exit at sigma = 1 and one_forward at sigma = 1 stop before convergence: their chunk is still written
     with end tokens after the first, and its length counted."""
-    m = models[("tiny", 0.0)]
+    m = models[("tiny", 2.0)]
     pre = random_prefix(m.cfg, 8, 3)
     for name in ("early_exit", "one_forward"):
         res, _, _ = get_decoder(name).run(m, pre, sigma=1)
@@ -119,12 +123,12 @@ def test_approximate_decoders_return_finished_chunks(models):
 
 
 def test_what_reads_bins_or_steps_is_refused_with_the_reason(models):
-    m = models[("tiny", 0.0)]
+    m = models[("tiny", 2.0)]
     with pytest.raises(ValueError, match="relaxed.*fixed-length chunks of action bins.*valid decoders for it: ar"):
         get_decoder("relaxed").resolve(m)
     with pytest.raises(ValueError, match="r=1 is invalid.*0 on FAST tokens"):
         get_decoder("speculative").resolve(m, draft="prev", r=1)
-    chunk = fast_model("tiny", 0.0, attention="chunk")
+    chunk = fast_model("tiny", 2.0, attention="chunk")
     with pytest.raises(ValueError, match="block_diffusion.*time steps.*valid decoders for it: mask_predict, parallel"):
         get_decoder("block_diffusion").resolve(chunk)
 
@@ -133,7 +137,7 @@ def test_diffusion_decoders_fill_the_whole_maximum_and_finish_it():
     """mask_predict / parallel on a chunk-attention model of variable-length chunks: the plain reference (the
     diffusion tests' own) over all n slots, then written as every decoder's output is."""
     from tests.decoders.test_diffusion import reference
-    m = fast_model("tiny", 1.5, attention="chunk")
+    m = fast_model("tiny", 3.0, attention="chunk")
     lengths = []
     for batch, seed in [(1, s) for s in range(8)] + [(8, 50)]:
         pre = random_prefix(m.cfg, batch, seed)
