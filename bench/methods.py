@@ -233,3 +233,25 @@ def fast_methods(suite: str, teacher: str) -> list[Method]:
     if has_student(suite, fused) and student_teacher(suite, fused) == t:
         ms += [make_method(suite, "one_forward", {"sigma": s}, fused) for s in (1, 2)]
     return ms
+
+
+def frontier_methods(suite: str, teacher: str) -> list[Method]:
+    """frontier: every decoder family beside AR on the same episodes, each at 1, 2 and 4 forward calls per chunk
+    where it can be (bench.report.calls counts them), and the exact decoders at their best: AR; Jacobi and
+    speculative decoding from the previous chunk (exact); speculative with the CEED student drafting; CEED at sigma
+    1 and 3 (2 and 4 calls); one_forward on the fused student at sigma 1, 2, 4 (1, 2, 4 calls); and the discrete-
+    diffusion policy: parallel (1 call), mask_predict at 2 and 4 steps, block_diffusion over blocks of 2 time steps
+    in one call each (2 calls) and of 1 step (4 calls). A family whose checkpoint the suite lacks is left out."""
+    ms = [make_method(suite, "ar", model=teacher), make_method(suite, "jacobi", {"init": "prev"}, teacher),
+          make_method(suite, "speculative", {"draft": "prev"}, teacher)]
+    if has_student(suite) and teacher == student_teacher(suite):
+        ms += [make_method(suite, "speculative", {"draft": "student"}, teacher),
+               make_method(suite, "ceed", {"sigma": 1}), make_method(suite, "ceed", {"sigma": 3})]
+    if has_student(suite, "student_fused") and teacher == student_teacher(suite, "student_fused"):
+        ms += [make_method(suite, "one_forward", {"sigma": s}, "student_fused") for s in (1, 2, 4)]
+    if has_student(suite, DIFFUSION):
+        ms += [make_method(suite, "parallel", model=DIFFUSION),
+               *[make_method(suite, "mask_predict", {"steps": k}, DIFFUSION) for k in (2, 4)],
+               make_method(suite, "block_diffusion", {"block": 2, "steps": 1}, DIFFUSION),
+               make_method(suite, "block_diffusion", {"block": 1, "steps": 1}, DIFFUSION)]
+    return ms
