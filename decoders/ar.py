@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import DecodeResult, Decoder, end_token, finish, register
+from .base import DecodeResult, Decoder, end_token, first_end, register
 
 
 def decode_ar(model, prefilled, n: int, **_) -> DecodeResult:
@@ -28,9 +28,8 @@ def decode_ar(model, prefilled, n: int, **_) -> DecodeResult:
     tokens = torch.cat(out, 1)
     if end is None:
         return DecodeResult(tokens, torch.full((B,), n - 1, dtype=torch.long))
-    tokens = torch.cat([tokens, tokens.new_full((B, n - tokens.shape[1]), end)], 1)
-    tokens, lengths = finish(tokens, end)
-    return DecodeResult(tokens, (lengths - 1).clamp(max=n - 1).cpu())
+    tokens = torch.cat([tokens, tokens.new_full((B, n - tokens.shape[1]), end)], 1)   # Decoder.run finishes it
+    return DecodeResult(tokens, first_end(tokens, end).clamp(max=n - 1).cpu())   # end at e: e passes
 
 
 AR = register(Decoder("ar", decode_ar, family="autoregressive",

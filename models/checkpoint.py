@@ -73,7 +73,7 @@ def load_checkpoint(path: str | Path, suite: str | None = None, action_dim: int 
     if atok.action_dim != mcfg.action_dim:
         raise CheckpointError(f"{cfg_file}: tokenizer has {atok.action_dim} dims but the model {mcfg.action_dim}; "
                               "valid: a tokenizer of the model's action_dim")
-    fast = getattr(atok, "kind", "") == "fast"
+    fast = atok.kind == "fast"
     if fast != bool(getattr(mcfg, "max_tokens", 0)) or fast and (atok.vocab_size, atok.max_tokens) != (
             mcfg.vocab_size, mcfg.max_tokens):
         raise CheckpointError(f"{cfg_file}: the action tokenizer ({'FAST' if fast else '256 bins'}) does not fit the "

@@ -68,23 +68,13 @@ class FastTokenizer:
         return self.n_bpe + 1
 
     # ---- the coefficient strings
-    def _normalised(self, chunks: np.ndarray) -> np.ndarray:
-        a = np.asarray(chunks, dtype=np.float64)
-        n = self.norm
-        x = np.clip(2.0 * (a - n.q01) / (n.q99 - n.q01) - 1.0, -1.0, 1.0)
-        for d in n.binary_dims:
-            x[..., d] = np.where(a[..., d] > 0, 1.0, -1.0)
-        return x
-
     def coefficients(self, chunks: np.ndarray) -> np.ndarray:
         """(N, T, D) actions -> (N, T * D) rounded, scaled DCT coefficients, low frequency first (unclipped)."""
         self._check(chunks)
-        c = dct(self._normalised(chunks), type=2, axis=1, norm="ortho") * self.scale
-        return np.rint(c).astype(np.int64).reshape(len(chunks), -1)
+        return coefficients(self.norm, chunks, self.scale)
 
     def _strings_of(self, coeffs: np.ndarray) -> list[str]:
-        c = np.clip(coeffs, self.lo, self.hi) - self.lo + BASE
-        return ["".join(map(chr, row)) for row in c]
+        return strings(coeffs, self.lo, self.hi)
 
     # ---- encode / decode
     def encode_chunks(self, chunks: np.ndarray) -> np.ndarray:
@@ -123,15 +113,7 @@ class FastTokenizer:
                 continue
             coeffs[i] = np.frombuffer(s.encode("utf-32-le"), dtype=np.uint32).astype(np.int64) - BASE + self.lo
         x = idct(coeffs.reshape(-1, T, D) / self.scale, type=2, axis=1, norm="ortho")
-        return self._denormalised(x), Malformed(no_end, bad)
-
-    def _denormalised(self, x: np.ndarray) -> np.ndarray:
-        n = self.norm
-        x = np.clip(x, -1.0, 1.0)
-        a = (x + 1.0) / 2.0 * (n.q99 - n.q01) + n.q01
-        for d in n.binary_dims:
-            a[..., d] = np.where(x[..., d] >= 0, 1.0, -1.0)
-        return a.astype(np.float32)
+        return self.norm.denormalise(x), Malformed(no_end, bad)
 
     def _check(self, chunks):
         s = np.shape(chunks)
@@ -150,20 +132,18 @@ class FastTokenizer:
         if scale <= 0 or vocab < 2:
             raise ValueError(f"FAST scale {scale} / vocabulary {vocab}; valid: scale > 0, vocabulary >= 2")
         norm = norm or ActionTokenizer.fit(chunks.reshape(-1, chunks.shape[-1]), binary_dims)
-        probe = cls.__new__(cls)
-        probe.norm, probe.chunk, probe.scale = norm, chunks.shape[1], float(scale)
-        coeffs = probe.coefficients(chunks)
+        coeffs = coefficients(norm, chunks, scale)
         lo, hi = int(coeffs.min()), int(coeffs.max())
         alphabet = [chr(BASE + k) for k in range(hi - lo + 1)]
         if vocab < len(alphabet):
             raise ValueError(f"FAST vocabulary {vocab} is smaller than its {len(alphabet)} coefficient values "
                              f"({lo}..{hi} at scale {scale}); valid: a vocabulary of at least {len(alphabet)}")
         bpe = Tokenizer(models.BPE())
-        probe.lo, probe.hi = lo, hi
         trainer = trainers.BpeTrainer(vocab_size=vocab, min_frequency=2, show_progress=False,
                                       initial_alphabet=alphabet, max_token_length=10_000)
-        bpe.train_from_iterator(probe._strings_of(coeffs), trainer=trainer)
-        lengths = [len(e.ids) + 1 for e in bpe.encode_batch(probe._strings_of(coeffs))]
+        text = strings(coeffs, lo, hi)
+        bpe.train_from_iterator(text, trainer=trainer)
+        lengths = [len(e.ids) + 1 for e in bpe.encode_batch(text)]
         return cls(norm, chunks.shape[1], scale, lo, hi, bpe.to_str(), max(lengths))
 
     def state_dict(self) -> dict:
@@ -174,6 +154,19 @@ class FastTokenizer:
     def from_state_dict(cls, d: dict) -> "FastTokenizer":
         return cls(ActionTokenizer.from_state_dict(d["norm"]), d["chunk"], d["scale"], d["lo"], d["hi"],
                    json.dumps(d["bpe"]), d["max_tokens"])
+
+
+def coefficients(norm: ActionTokenizer, chunks: np.ndarray, scale: float) -> np.ndarray:
+    """(N, T, D) actions -> (N, T * D) integers: the normalised chunk's DCT-II over its steps (orthonormal), times
+    `scale`, rounded, flattened low frequency first (all dimensions' coefficient 0, then 1, ...)."""
+    c = dct(norm.normalise(chunks), type=2, axis=1, norm="ortho") * scale
+    return np.rint(c).astype(np.int64).reshape(len(chunks), -1)
+
+
+def strings(coeffs: np.ndarray, lo: int, hi: int) -> list[str]:
+    """Coefficient rows -> one character per coefficient (clipped into lo..hi), what the BPE vocabulary compresses."""
+    c = np.clip(coeffs, lo, hi) - lo + BASE
+    return ["".join(map(chr, row)) for row in c]
 
 
 def token_figures(tok, actions: np.ndarray, train_idx, val_idx) -> dict:

@@ -32,7 +32,7 @@ def to_prefix(batch: dict, device="cpu") -> dict[str, torch.Tensor]:
 def action_tokens(tok, actions: np.ndarray) -> torch.Tensor:
     """(N, chunk, A) actions -> (N, n) tokens: 256 bins step-major (all dims of step 0, then step 1, ...), n = chunk*A;
     or FAST tokens (models/fast.py), n = max_tokens, each chunk ended and padded by the end token."""
-    if getattr(tok, "kind", "") == "fast":
+    if tok.kind == "fast":
         return torch.as_tensor(tok.encode_chunks(actions))
     return torch.as_tensor(tok.encode(actions).reshape(len(actions), -1))
 
@@ -41,7 +41,7 @@ def tokens_to_actions(tok, tokens: torch.Tensor | np.ndarray, action_dim: int, m
     """(N, n) tokens -> (N, chunk, A) actions; `malformed`: also what FAST could not read (models.fast.Malformed;
     None for bins, which always decode)."""
     t = tokens.cpu().numpy() if isinstance(tokens, torch.Tensor) else np.asarray(tokens)
-    if getattr(tok, "kind", "") == "fast":
+    if tok.kind == "fast":
         actions, bad = tok.decode_chunks(t)
     else:
         actions, bad = tok.decode(t.reshape(len(t), -1, action_dim)), None

@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 import zlib
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -17,6 +18,7 @@ N_BINS = 256
 
 @dataclass
 class ActionTokenizer:
+    kind: ClassVar[str] = "bins"          # the action tokens (models/fast.py's FastTokenizer: "fast")
     q01: np.ndarray                       # (D,) per-dimension low quantile
     q99: np.ndarray                       # (D,) per-dimension high quantile
     binary_dims: tuple[int, ...] = ()
@@ -56,11 +58,8 @@ class ActionTokenizer:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape[-1] != self.action_dim:
             raise ValueError(f"actions have {a.shape[-1]} dims, tokenizer expects {self.action_dim}")
-        x = np.clip(2.0 * (a - self.q01) / (self.q99 - self.q01) - 1.0, -1.0, 1.0)
-        tok = np.minimum(np.floor((x + 1.0) / 2.0 * self.n_bins), self.n_bins - 1).astype(np.int64)
-        for d in self.binary_dims:
-            tok[..., d] = np.where(a[..., d] > 0, self.n_bins - 1, 0)
-        return tok
+        x = self.normalise(a)                 # a binary dimension's -1 / +1 lands in the first / last bin
+        return np.minimum(np.floor((x + 1.0) / 2.0 * self.n_bins), self.n_bins - 1).astype(np.int64)
 
     def decode(self, tokens: np.ndarray) -> np.ndarray:
         """(..., D) tokens -> (..., D) float32 actions at bin centres."""
@@ -69,10 +68,23 @@ class ActionTokenizer:
             raise ValueError(f"tokens have {t.shape[-1]} dims, tokenizer expects {self.action_dim}")
         if t.size and (t.min() < 0 or t.max() >= self.n_bins):
             raise ValueError(f"action tokens must lie in [0, {self.n_bins}), got [{t.min()}, {t.max()}]")
-        x = (t + 0.5) / self.n_bins * 2.0 - 1.0
+        return self.denormalise((t + 0.5) / self.n_bins * 2.0 - 1.0)   # the upper half of a binary dim's bins: +1
+
+    def normalise(self, actions: np.ndarray) -> np.ndarray:
+        """(..., D) actions -> [-1, 1] from each dimension's [q01, q99], clipped; a binary dimension -1 / +1 by sign
+        (what both action tokenizers quantise: these bins, and FAST's DCT, models/fast.py)."""
+        a = np.asarray(actions, dtype=np.float64)
+        x = np.clip(2.0 * (a - self.q01) / (self.q99 - self.q01) - 1.0, -1.0, 1.0)
+        for d in self.binary_dims:
+            x[..., d] = np.where(a[..., d] > 0, 1.0, -1.0)
+        return x
+
+    def denormalise(self, x: np.ndarray) -> np.ndarray:
+        """The inverse of `normalise` (clipped to [-1, 1]; a binary dimension +1 where x >= 0, else -1), float32."""
+        x = np.clip(x, -1.0, 1.0)
         a = (x + 1.0) / 2.0 * (self.q99 - self.q01) + self.q01
         for d in self.binary_dims:
-            a[..., d] = np.where(t[..., d] >= self.n_bins // 2, 1.0, -1.0)
+            a[..., d] = np.where(x[..., d] >= 0, 1.0, -1.0)
         return a.astype(np.float32)
 
     def state_dict(self) -> dict:

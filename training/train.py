@@ -74,7 +74,7 @@ def make_model(suite, samples: dict, obs_keys, chunk, d_model, n_layers, n_heads
                state_encoder="chunk", arch: str = "ours", image_encoder: str = "linear", patch: int = 8,
                attention: str = "causal", action_tok=None):
     a = samples["actions"]
-    fast = getattr(action_tok, "kind", "") == "fast"   # FAST tokens (models/fast.py): its vocabulary and max length
+    fast = action_tok is not None and action_tok.kind == "fast"   # FAST tokens (models/fast.py): its vocabulary and max length
     if arch != "ours":
         return _normalised(make_hf_model(suite, samples, obs_keys, chunk, d_model, n_layers, n_heads, instr_len,
                                          dropout, arch), samples, obs_keys)
@@ -510,7 +510,7 @@ def record(a, s: Settings, data: TrainData, run: Run, partial: bool) -> dict:
             **({"init_from": run.init_record} if run.init_record else {}),
             **({"render": data.render} if data.render else {}),
             **({"action_tokens": token_figures(run.action_tok, data.samples["actions"], data.train_idx,
-                                               data.val_idx)} if getattr(run.action_tok, "kind", "") == "fast" else {}),
+                                               data.val_idx)} if run.action_tok.kind == "fast" else {}),
             **({"partial": f"step {history[-1]['step'] if history else 0} of {s.config['steps']}"} if partial else {})}
 
 

@@ -83,7 +83,7 @@ class TokenPolicy:
         # detokenizing as one table lookup: the tokenizer's decode is elementwise, so decoding every bin once gives
         # the same numbers as decoding each chunk
         self._centres = None
-        if model.vocab_size <= getattr(action_tok, "n_bins", 0) and not hasattr(model, "to_bins"):
+        if action_tok.kind == "bins" and model.vocab_size <= action_tok.n_bins and not hasattr(model, "to_bins"):
             bins = np.arange(model.vocab_size)
             self._centres = action_tok.decode(np.repeat(bins[:, None], c.action_dim, 1))   # (V, action_dim)
             self._dims = np.arange(c.action_dim)

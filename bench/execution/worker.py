@@ -212,7 +212,7 @@ def _action_tokens(mi: int) -> str:
     pol = _W["policies"].get(mi)
     if pol is None or not hasattr(pol, "action_tok"):
         return "-"
-    return getattr(pol.action_tok, "kind", "bins")
+    return pol.action_tok.kind
 
 
 def _crash_for_test(task_name: str, episode: int) -> None:

@@ -36,7 +36,7 @@ for scale in (5.0, 10.0, 20.0):
         t0 = time.perf_counter()
         tok = FastTokenizer.fit(train, scale=scale, vocab=vocab, norm=bins)
         fit_s = time.perf_counter() - t0
-        ids = tok.encode_chunks(val) if tok.max_tokens >= 1 else None
+        ids = tok.encode_chunks(val)
         k = tok.lengths(ids)
         rec, bad = tok.decode_chunks(ids)
         rows.append((f"FAST scale {scale:g}, BPE {vocab}" + (" (fast_teacher's)" if (scale, vocab) == (10, 1024) else ""),

@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from models.fast import FastTokenizer, load_action_tokenizer
 from models.tokenizers import ActionTokenizer
@@ -125,4 +124,3 @@ def test_a_fast_policy_trains_and_runs_through_the_harness(tmp_path, train_demo_
                   "--fast-scale", "5", *TINY_TRAIN]) == 2
     assert "valid: --action-tokenizer fast with them" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
-    torch.set_num_threads(1)
